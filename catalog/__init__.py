@@ -1,0 +1,1 @@
+"""Reference tables (FACS vocabulary, the paper's tables), shipped as package data."""

@@ -1,0 +1,67 @@
+"""The ``d3dfacs`` command line.
+
+Each subcommand is one module in this package that defines ``NAME``,
+``HELP``, ``EXAMPLES`` (shown under ``--help``), ``ORDER`` (its place in the
+listing), ``configure(parser)`` and ``run(args) -> int``. Modules are found
+by name, so adding a command means adding a file.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from ..errors import D3dfacsError
+
+
+def _command_modules():
+    modules = []
+    for info in pkgutil.iter_modules(__path__):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        if hasattr(module, "NAME"):
+            modules.append(module)
+    return sorted(modules, key=lambda m: (getattr(m, "ORDER", 100), m.NAME))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="d3dfacs",
+        description="Dynamic 3D FACS data: synthesise, ingest, query, register "
+                    "and model D3DFACS-format corpora.",
+        epilog="Run 'd3dfacs COMMAND --help' for a command's options and examples.\n"
+               "Start with:  d3dfacs demo",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    from .. import __version__
+    parser.add_argument("--version", action="version", version=f"d3dfacs {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in _command_modules():
+        sub = commands.add_parser(
+            module.NAME, help=module.HELP, description=module.HELP,
+            epilog="examples:\n" + module.EXAMPLES.rstrip(),
+            formatter_class=argparse.RawDescriptionHelpFormatter)
+        module.configure(sub)
+        sub.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except D3dfacsError as error:
+        print(f"d3dfacs {args.command}: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Versioned schemas of the store and the raw-corpus files, shipped as package data."""
