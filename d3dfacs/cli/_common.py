@@ -1,0 +1,50 @@
+"""Arguments and helpers shared by the commands that take a STORE."""
+from __future__ import annotations
+
+from ..errors import ParameterError
+
+
+def add_store_arguments(parser) -> None:
+    parser.add_argument("store", metavar="STORE",
+                        help="store folder or fsspec URL (e.g. s3://bucket/d3dfacs)")
+    parser.add_argument("--storage-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="fsspec storage option, repeatable (e.g. "
+                             "endpoint_url=http://127.0.0.1:9000)")
+
+
+def parse_key_values(items: list[str], what: str) -> dict[str, str]:
+    """``["a=1", "b=x"]`` -> ``{"a": "1", "b": "x"}``, with a clear error."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ParameterError(f"{what} {item!r} is not KEY=VALUE")
+        out[key.strip()] = value
+    return out
+
+
+def storage_options(args) -> dict | None:
+    options = parse_key_values(getattr(args, "storage_option", []), "--storage-option")
+    return _s3_client_options(options) if options else None
+
+
+def _s3_client_options(options: dict) -> dict:
+    # s3fs takes the endpoint inside client_kwargs; accept it at top level too.
+    endpoint = options.pop("endpoint_url", None)
+    if endpoint:
+        options.setdefault("client_kwargs", {})["endpoint_url"] = endpoint
+    return options
+
+
+def open_store(args, mode: str = "r"):
+    from ..store import Store
+    return Store.open(args.store, storage_options=storage_options(args), mode=mode)
+
+
+def print_table(frame, fmt: str = "table") -> None:
+    if fmt == "csv":
+        print(frame.to_csv(index=False), end="")
+    elif fmt == "json":
+        print(frame.to_json(orient="records", indent=1))
+    else:
+        print(frame.to_string(index=False) if len(frame) else "(no rows)")

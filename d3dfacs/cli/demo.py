@@ -1,0 +1,41 @@
+"""``d3dfacs demo``: the main job on the built-in synthetic corpus."""
+from __future__ import annotations
+
+NAME = "demo"
+ORDER = 1
+HELP = "Run the main job on a synthetic corpus: synth, ingest, the pipeline steps, a summary."
+EXAMPLES = """
+  d3dfacs demo                          # small preset into ./d3dfacs-demo
+  d3dfacs demo --out /tmp/demo --preset tiny
+  d3dfacs demo --frames 12              # a shorter corpus
+"""
+
+
+def configure(parser) -> None:
+    parser.add_argument("--out", default="d3dfacs-demo", help="output folder (default ./d3dfacs-demo)")
+    parser.add_argument("--preset", default="small", help="synthetic preset (default small)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=None, help="frames per sequence")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    from ..demo import run_demo
+    overrides = {"n_frames": args.frames} if args.frames else {}
+    result = run_demo(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
+                      progress=not args.quiet, **overrides)
+    print("\n== summary")
+    from ..store import Store
+    from ..transforms.provenance import status
+    store = Store.open(result.store_url)
+    sequences = store.table("sequences")
+    print(f"store: {result.store_url}")
+    print(f"{sequences['subject'].nunique()} subjects, {len(sequences)} sequences, "
+          f"{int(sequences['n_frames'].sum())} frames")
+    table = status(store)
+    print(table.pivot_table(index="step", columns="state", values="sequence_id",
+                            aggfunc="count", fill_value=0).to_string())
+    for label, seconds in result.timings_s.items():
+        print(f"  {label:<20} {seconds:7.1f} s")
+    return 0

@@ -1,0 +1,59 @@
+"""The main job, end to end, on a synthetic corpus: ``d3dfacs demo``."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class DemoResult:
+    raw_dir: Path
+    store_url: str
+    timings_s: dict[str, float] = field(default_factory=dict)
+    reports: dict[str, object] = field(default_factory=dict)
+
+
+def _timed(result: DemoResult, label: str, func, *args, **kwargs):
+    print(f"\n== {label}", flush=True)
+    started = time.perf_counter()
+    value = func(*args, **kwargs)
+    result.timings_s[label] = time.perf_counter() - started
+    return value
+
+
+def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", seed: int = 0,
+             workers: int = 2, progress: bool = True, **synth_overrides) -> DemoResult:
+    """Synthesise a corpus, ingest it, and run the pipeline on it.
+
+    Parameters
+    ----------
+    out_dir : path
+        Receives ``raw/`` (the D3DFACS-format tree) and ``store/``.
+    preset : str
+        Synthetic preset (``tiny``, ``small``, ...).
+    seed : int
+    workers : int
+        Local worker processes for ingest and transforms.
+    synth_overrides
+        Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``, ...).
+    """
+    from .ingest import ingest
+    from .store import Store
+    from .synth import generate_corpus
+    from .transforms import run
+
+    out_dir = Path(out_dir)
+    result = DemoResult(out_dir / "raw", str(out_dir / "store"))
+    if not (result.raw_dir / "facs_coding.csv").exists():
+        _timed(result, f"synth ({preset})", generate_corpus, result.raw_dir, preset=preset,
+               seed=seed, progress=progress, **synth_overrides)
+    result.reports["ingest"] = _timed(result, "ingest", ingest, result.raw_dir,
+                                      result.store_url, with_groundtruth=True,
+                                      workers=workers, progress=progress)
+    store = Store.open(result.store_url, mode="r+")
+    for step in ("rasterise",):
+        report = _timed(result, step, run, store, step, workers=workers, progress=progress)
+        print(report.summary_line())
+        result.reports[step] = report
+    return result

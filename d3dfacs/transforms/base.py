@@ -1,0 +1,156 @@
+"""What a transform is: a name, a version, typed parameters, inputs, outputs.
+
+A transform turns one sequence's input arrays into derived arrays. It is a
+pure function of its inputs and parameters, so its outputs carry a
+fingerprint: a hash of the transform's name, version and parameters and of
+the fingerprints of its inputs (Lance / HF ``datasets`` style). The runner
+(:mod:`d3dfacs.transforms.runner`) uses fingerprints to skip work that is
+up to date and to tell stale outputs from current ones.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from ..errors import ParameterError
+
+RAW_STEP = "raw"
+
+
+@dataclass(frozen=True)
+class Param:
+    """A typed transform parameter.
+
+    Parameters
+    ----------
+    name : str
+    type : type
+        ``int``, ``float``, ``str`` or ``bool``; CLI strings are converted.
+    default : object
+    help : str
+    choices : tuple, optional
+        Allowed values.
+    minimum, maximum : float, optional
+        Inclusive bounds for numbers.
+    """
+
+    name: str
+    type: type
+    default: Any
+    help: str = ""
+    choices: tuple | None = None
+    minimum: float | None = None
+    maximum: float | None = None
+
+    def convert(self, value: Any) -> Any:
+        """Coerce and validate ``value``, raising :class:`ParameterError`."""
+        try:
+            value = _coerce(self.type, value)
+        except (TypeError, ValueError):
+            raise ParameterError(
+                f"parameter {self.name!r}: {value!r} is not a valid {self.type.__name__}"
+            ) from None
+        if self.choices is not None and value not in self.choices:
+            raise ParameterError(
+                f"parameter {self.name!r}: {value!r} is not one of {list(self.choices)}")
+        if self.minimum is not None and value < self.minimum:
+            raise ParameterError(f"parameter {self.name!r}: {value} < minimum {self.minimum}")
+        if self.maximum is not None and value > self.maximum:
+            raise ParameterError(f"parameter {self.name!r}: {value} > maximum {self.maximum}")
+        return value
+
+
+def _coerce(kind: type, value: Any) -> Any:
+    if kind is bool and isinstance(value, str):
+        lowered = value.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(value)
+    if kind is int and isinstance(value, float) and not value.is_integer():
+        raise ValueError(value)
+    if kind in (int, float) and isinstance(value, bool):
+        raise ValueError(value)
+    return kind(value)
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """A derived array a transform writes for each sequence.
+
+    ``array_kwargs`` is called with the array's shape and the parameters and
+    returns extra ``zarr.create_array`` keyword arguments (chunks, codecs).
+    """
+
+    name: str
+    dtype: str
+    dimension_names: tuple[str, ...]
+    units: str = ""
+    array_kwargs: Callable[[tuple[int, ...], Mapping[str, Any]], dict] | None = None
+
+
+@dataclass(frozen=True)
+class Transform:
+    """A catalogue-level transform: computes per sequence, writes derived arrays.
+
+    Subclasses set the class attributes and implement :meth:`compute`.
+    """
+
+    name: str = ""
+    version: str = "1"
+    description: str = ""
+    params: tuple[Param, ...] = ()
+    reads: tuple[str, ...] = (RAW_STEP,)
+    writes: tuple[OutputSpec, ...] = ()
+    examples: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def resolve_params(self, given: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Defaults overlaid with ``given``, each validated; unknown names raise."""
+        given = dict(given or {})
+        known = {p.name: p for p in self.params}
+        unknown = sorted(set(given) - set(known))
+        if unknown:
+            raise ParameterError(
+                f"{self.name}: unknown parameter(s) {unknown}; known: {sorted(known)}")
+        return {name: p.convert(given.get(name, p.default)) for name, p in known.items()}
+
+    def output(self, name: str) -> OutputSpec:
+        for spec in self.writes:
+            if spec.name == name:
+                return spec
+        raise KeyError(f"{self.name} writes no array {name!r}")
+
+    def compute(self, inputs, outputs, params: Mapping[str, Any]) -> dict:
+        """Compute one sequence.
+
+        Parameters
+        ----------
+        inputs : d3dfacs.transforms.runner.SequenceInputs
+            Read access to this sequence's input arrays and catalogue rows.
+        outputs : d3dfacs.transforms.runner.OutputSink
+            Creates this transform's output arrays (``outputs.create(name,
+            shape)``), to be filled frame by frame.
+        params : dict
+            Validated parameters.
+
+        Returns
+        -------
+        dict
+            Summary figures for the catalogue (JSON-serialisable), e.g.
+            frames processed and quality measures.
+        """
+        raise NotImplementedError
+
+
+def fingerprint(name: str, version: str, params: Mapping[str, Any],
+                input_fingerprints: Mapping[str, str]) -> str:
+    """SHA-256 over a transform's identity, parameters and input fingerprints."""
+    payload = json.dumps({"transform": name, "version": version,
+                          "params": dict(sorted(params.items())),
+                          "inputs": dict(sorted(input_fingerprints.items()))},
+                         sort_keys=True, default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()

@@ -1,0 +1,115 @@
+"""Where derived arrays came from: per-step status and lineage chains."""
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+
+from ..errors import D3dfacsError
+from .base import RAW_STEP
+from .runner import current_outputs, input_state
+
+
+def status(store, steps: list[str] | None = None) -> pd.DataFrame:
+    """Per step and sequence: ``done``, ``stale``, ``missing`` or ``failed``.
+
+    An output is stale when the fingerprints of its inputs changed since it
+    was computed (an input was re-ingested or recomputed with other
+    parameters); missing when it has never been computed (``detail`` says
+    when an input step is missing too).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``step``, ``sequence_id``, ``state``, ``detail``,
+        ``fingerprint``, ``created_at``.
+    """
+    from . import available, get_transform
+
+    sequences = store.table("sequences")
+    derived = current_outputs(store)
+    rows = []
+    for name in steps or available():
+        transform = get_transform(name)
+        for sequence in sequences.to_dict("records"):
+            rows.append(_state(store, transform, sequence, derived))
+    return pd.DataFrame(rows, columns=["step", "sequence_id", "state", "detail",
+                                       "fingerprint", "created_at"])
+
+
+def _state(store, transform, sequence, derived) -> dict:
+    key = (sequence["sequence_id"], transform.name)
+    row = {"step": transform.name, "sequence_id": sequence["sequence_id"],
+           "fingerprint": "", "created_at": pd.NaT}
+    fps, _, problem = input_state(store, transform, sequence, derived)
+    if key not in derived.index:
+        return {**row, "state": "missing", "detail": problem}
+    record = derived.loc[key]
+    row.update(fingerprint=record["fingerprint"], created_at=record["created_at"])
+    if record["status"] == "failed":
+        return {**row, "state": "failed", "detail": str(record["error"]).splitlines()[0]}
+    recorded = sorted(record["input_fingerprints"])
+    current = sorted(f"{k}:{v}" for k, v in fps.items())
+    if problem or recorded != current:
+        changed = sorted({r.split(":")[0] for r in set(recorded) ^ set(current)})
+        return {**row, "state": "stale",
+                "detail": problem or f"input changed: {', '.join(changed)}"}
+    return {**row, "state": "done", "detail": ""}
+
+
+def lineage(store, array_path: str) -> list[dict]:
+    """The chain from a derived array back to the raw files.
+
+    Parameters
+    ----------
+    array_path : str
+        A derived array's path (``sequences/Joe/1+2/rasterise/<key>/image3d``)
+        or its prefix, as listed by ``d3dfacs status``.
+
+    Returns
+    -------
+    list of dict
+        One entry per step, newest first, ending with the raw entry that
+        lists the sequence's source files and their checksums.
+    """
+    derived = store.table("derived")
+    path = array_path.strip("/")
+    match = derived[derived["array_path"].map(lambda p: path == p or path.startswith(p + "/"))]
+    if match.empty:
+        raise D3dfacsError(f"no derived output contains {array_path!r}; "
+                           "see 'd3dfacs status' for the current outputs")
+    chain = []
+    record = match.iloc[0]
+    while True:
+        chain.append({
+            "step": record["step"], "sequence_id": record["sequence_id"],
+            "array_path": record["array_path"], "fingerprint": record["fingerprint"],
+            "params": json.loads(record["params_json"] or "{}"),
+            "code_version": record["code_version"], "created_at": str(record["created_at"]),
+        })
+        inputs = dict(item.split(":", 1) for item in record["input_fingerprints"])
+        upstream = [(s, fp) for s, fp in inputs.items() if s != RAW_STEP]
+        if RAW_STEP in inputs:
+            chain.append(_raw_entry(store, record["sequence_id"], inputs[RAW_STEP]))
+        if not upstream:
+            return chain
+        step, fp = upstream[0]
+        found = derived[(derived["fingerprint"] == fp) & (derived["step"] == step)]
+        if found.empty:
+            chain.append({"step": step, "fingerprint": fp, "missing": True})
+            return chain
+        record = found.iloc[0]
+
+
+def _raw_entry(store, sequence_id: str, content_hash: str) -> dict:
+    sequences = store.table("sequences").set_index("sequence_id")
+    frames = store.table("frames")
+    frames = frames[frames["sequence_id"] == sequence_id].sort_values("frame")
+    current = sequences.loc[sequence_id] if sequence_id in sequences.index else None
+    sources = [c for c in ("obj_path", "bmp_path", "ply_path") if c in frames.columns]
+    return {
+        "step": RAW_STEP, "sequence_id": sequence_id, "fingerprint": content_hash,
+        "array_path": None if current is None else current["array_prefix"],
+        "current": current is not None and current["content_hash"] == content_hash,
+        "files": frames[["frame", *sources]].to_dict("records"),
+    }

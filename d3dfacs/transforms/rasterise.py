@@ -1,0 +1,75 @@
+"""Step 1, ``rasterise``: the paper's 2D-to-3D mapping I3D(u) = x (Section 4.1).
+
+For every frame, each mesh triangle is rasterised in UV space and every
+covered pixel gets its 3D position by barycentric interpolation. The UV
+faces are rasterised and xyz is interpolated through the matching vertex
+faces, so seams (one vertex, several texture coordinates) are handled.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..image3d import image3d_array_kwargs, mesh_to_image3d
+from .base import RAW_STEP, OutputSpec, Param, Transform
+
+
+def _frame_mesh(inputs, index: int):
+    """Frame ``index``'s mesh from the ragged raw arrays (frame-local faces)."""
+    def span(name: str) -> slice:
+        offsets = inputs.array(RAW_STEP, name)
+        a, b = offsets[index:index + 2]
+        return slice(int(a), int(b))
+    vertices = inputs.array(RAW_STEP, "vertices_mm")[span("vertex_offsets")]
+    uvs = inputs.array(RAW_STEP, "uvs")[span("uv_offsets")]
+    faces = span("face_offsets")
+    faces_v = inputs.array(RAW_STEP, "faces_v")[faces]
+    faces_vt = inputs.array(RAW_STEP, "faces_vt")[faces]
+    return vertices, uvs, faces_v, faces_vt
+
+
+def _image3d_kwargs(shape, params):
+    return image3d_array_kwargs(precision_mm=params["precision_mm"], shape=shape)
+
+
+class Rasterise(Transform):
+    def compute(self, inputs, outputs, params):
+        texture = inputs.array(RAW_STEP, "texture")
+        n_frames, rows, cols = texture.shape[:3]
+        image3d = outputs.create("image3d", (n_frames, rows, cols, 3))
+        mask = outputs.create("mask", (n_frames, rows, cols))
+        degenerate = np.zeros(n_frames, np.int32)
+        flipped = np.zeros(n_frames, np.int32)
+        coverage = np.zeros(n_frames, np.float32)
+        for index in range(n_frames):
+            result = mesh_to_image3d(*_frame_mesh(inputs, index), (rows, cols))
+            image3d[index] = result.xyz_mm
+            mask[index] = result.mask
+            degenerate[index] = result.n_degenerate_faces
+            flipped[index] = result.n_flipped_faces
+            coverage[index] = result.coverage
+        for name, values in (("degenerate_faces", degenerate), ("flipped_faces", flipped),
+                             ("coverage", coverage)):
+            outputs.create(name, values.shape, chunks=values.shape)[:] = values
+        return {"n_frames": int(n_frames), "degenerate_faces": int(degenerate.sum()),
+                "flipped_faces": int(flipped.sum()),
+                "mean_coverage": float(coverage.mean()) if n_frames else 0.0}
+
+
+TRANSFORM = Rasterise(
+    name="rasterise", version="1",
+    description="UV-to-3D images: the 3D position of every covered UV pixel, in mm.",
+    params=(Param("precision_mm", float, 0.01, minimum=0.0, maximum=1.0,
+                  help="fixed-point step of the stored 3D image in mm "
+                       "(max error is half of it); 0 stores lossless float32"),),
+    reads=(RAW_STEP,),
+    writes=(
+        OutputSpec("image3d", "float32", ("frame", "v", "u", "xyz"), "mm", _image3d_kwargs),
+        OutputSpec("mask", "bool", ("frame", "v", "u")),
+        OutputSpec("degenerate_faces", "int32", ("frame",), "faces"),
+        OutputSpec("flipped_faces", "int32", ("frame",), "faces"),
+        OutputSpec("coverage", "float32", ("frame",), "fraction of pixels"),
+    ),
+    examples="d3dfacs run STORE rasterise\nd3dfacs run STORE rasterise --where 12+25 "
+             "--param precision_mm=0",
+    extra={"order": 1},
+)

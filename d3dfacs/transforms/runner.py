@@ -1,0 +1,393 @@
+"""Running a transform over catalogue rows: planning, executors, commits.
+
+The rules that keep a store consistent whichever executor runs the work:
+
+- one task computes one sequence and writes that sequence's output arrays,
+  whole, under a prefix named by the output fingerprint, so parallel tasks
+  never share a chunk or shard;
+- only the coordinator (the process that called :func:`run`) writes the
+  catalogue; an output becomes visible when its row enters the ``derived``
+  table, after the task that wrote it has returned, so a killed task leaves
+  only unreferenced arrays, never a half-written visible one;
+- results are committed in batches, so a killed run loses at most one batch
+  and a rerun skips everything already committed.
+"""
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..errors import D3dfacsError, ParameterError
+from .base import RAW_STEP, Transform, fingerprint
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything a worker needs to compute one sequence, picklable."""
+
+    store_url: str
+    storage_options: dict | None
+    transform: str
+    params: dict
+    sequence_id: str
+    sequence: dict
+    frames: list[int]
+    input_prefixes: dict[str, str]
+    input_fingerprints: dict[str, str]
+    output_prefix: str
+    fingerprint: str
+
+
+@dataclass
+class TaskResult:
+    sequence_id: str
+    fingerprint: str
+    output_prefix: str
+    status: str
+    error: str = ""
+    summary: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+@dataclass
+class RunReport:
+    """What a run did, per sequence."""
+
+    transform: str
+    selected: int = 0
+    up_to_date: list[str] = field(default_factory=list)
+    computed: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    blocked: dict[str, str] = field(default_factory=dict)
+    frames: int = 0
+    seconds: float = 0.0
+
+    def table(self) -> pd.DataFrame:
+        rows = ([(s, "up to date", "") for s in self.up_to_date]
+                + [(s, "computed", "") for s in self.computed]
+                + [(s, "failed", e) for s, e in self.failed.items()]
+                + [(s, "blocked", e) for s, e in self.blocked.items()])
+        return pd.DataFrame(rows, columns=["sequence_id", "outcome", "detail"])
+
+    def summary_line(self) -> str:
+        rate = self.frames / self.seconds if self.seconds > 0 else 0.0
+        return (f"{self.transform}: {self.selected} selected, {len(self.computed)} computed, "
+                f"{len(self.up_to_date)} up to date, {len(self.failed)} failed, "
+                f"{len(self.blocked)} blocked; {self.frames} frames in "
+                f"{self.seconds:.1f} s ({rate:.1f} frames/s)")
+
+
+class SequenceInputs:
+    """Read access, inside a task, to one sequence's inputs."""
+
+    def __init__(self, store, spec: TaskSpec):
+        self._store = store
+        self.spec = spec
+        self.sequence = spec.sequence
+        self.frames = np.asarray(spec.frames, dtype=np.int32)
+
+    def array(self, step: str, name: str):
+        """The zarr array ``name`` of input ``step`` for this sequence."""
+        try:
+            prefix = self.spec.input_prefixes[step]
+        except KeyError:
+            raise D3dfacsError(f"{self.spec.transform} did not declare input {step!r}") from None
+        return self._store.open_array(f"{prefix}/{name}")
+
+    def has(self, step: str, name: str) -> bool:
+        prefix = self.spec.input_prefixes.get(step)
+        if prefix is None:
+            return False
+        try:
+            self._store.open_array(f"{prefix}/{name}")
+        except Exception:
+            return False
+        return True
+
+
+class OutputSink:
+    """Creates a task's output arrays under its fingerprinted prefix."""
+
+    def __init__(self, store, transform: Transform, spec: TaskSpec):
+        self._store = store
+        self._transform = transform
+        self._spec = spec
+        self.created: list[str] = []
+
+    def create(self, name: str, shape: tuple[int, ...], **overrides):
+        out = self._transform.output(name)
+        kwargs = dict(chunks=(1,) + tuple(shape[1:]) if len(shape) > 1 else shape)
+        if out.array_kwargs is not None:
+            kwargs.update(out.array_kwargs(tuple(shape), self._spec.params))
+        kwargs.update(overrides)
+        kwargs.setdefault("dimension_names", out.dimension_names)
+        kwargs.setdefault("fill_value", 0)
+        array = self._store.zarr_root.create_array(
+            f"{self._spec.output_prefix}/{name}", shape=tuple(shape), dtype=out.dtype,
+            overwrite=True, **kwargs)
+        array.attrs.update({
+            "step": self._transform.name, "sequence_id": self._spec.sequence_id,
+            "fingerprint": self._spec.fingerprint, "units": out.units,
+            "code_version": __version__,
+        })
+        self.created.append(name)
+        return array
+
+
+def execute_task(spec: TaskSpec) -> TaskResult:
+    """Compute one sequence in this process (a worker or the coordinator)."""
+    from ..store import Store
+    from . import get_transform
+
+    started = time.perf_counter()
+    try:
+        store = Store.open(spec.store_url, storage_options=spec.storage_options, mode="r+")
+        transform = get_transform(spec.transform)
+        sink = OutputSink(store, transform, spec)
+        summary = transform.compute(SequenceInputs(store, spec), sink, spec.params) or {}
+        missing = [o.name for o in transform.writes if o.name not in sink.created]
+        if missing:
+            raise D3dfacsError(f"{spec.transform} did not write {missing}")
+        status, error = "done", ""
+    except D3dfacsError as exc:
+        status, error, summary = "failed", str(exc), {}
+    except Exception as exc:  # a bug or a bad input we did not foresee: record, go on
+        status, summary = "failed", {}
+        error = f"{type(exc).__name__}: {exc}\n" + traceback.format_exc(limit=4)
+    return TaskResult(spec.sequence_id, spec.fingerprint, spec.output_prefix, status,
+                      error, summary, time.perf_counter() - started)
+
+
+def _select(store, where) -> pd.DataFrame:
+    if where is None:
+        return store.table("sequences")
+    if isinstance(where, str):
+        return store.sequences(all_of=where) if where.strip() else store.table("sequences")
+    if isinstance(where, Mapping):
+        return store.sequences(**where)
+    if isinstance(where, pd.DataFrame):
+        return where
+    raise ParameterError(f"where must be a FACS string, a dict of query arguments or a "
+                         f"DataFrame, not {type(where).__name__}")
+
+
+def current_outputs(store) -> pd.DataFrame:
+    """The ``derived`` rows, indexed by (sequence_id, step)."""
+    derived = store.table("derived")
+    return derived.set_index(["sequence_id", "step"], drop=False)
+
+
+def input_state(store, transform: Transform, sequence: Mapping[str, Any],
+                derived: pd.DataFrame) -> tuple[dict, dict, str]:
+    """Fingerprints and array prefixes of a sequence's inputs.
+
+    Returns ``(fingerprints, prefixes, problem)``; ``problem`` is empty when
+    every input is available.
+    """
+    fingerprints, prefixes = {}, {}
+    for step in transform.reads:
+        if step == RAW_STEP:
+            fingerprints[step] = str(sequence["content_hash"])
+            prefixes[step] = str(sequence["array_prefix"])
+            continue
+        key = (sequence["sequence_id"], step)
+        if key not in derived.index or derived.loc[key, "status"] != "done":
+            return fingerprints, prefixes, f"input step {step!r} has not run"
+        row = derived.loc[key]
+        fingerprints[step] = str(row["fingerprint"])
+        prefixes[step] = str(row["array_path"])
+    return fingerprints, prefixes, ""
+
+
+def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
+         force: bool = False) -> tuple[list[TaskSpec], RunReport]:
+    """Decide which sequences need computing; nothing is written."""
+    selection = _select(store, where)
+    derived = current_outputs(store)
+    frames = store.table("frames")
+    frame_lists = frames.sort_values(["sequence_id", "frame"]).groupby("sequence_id")["frame"]
+    frame_lists = {k: [int(f) for f in v] for k, v in frame_lists}
+    report = RunReport(transform.name, selected=len(selection))
+    tasks = []
+    for sequence in selection.to_dict("records"):
+        sequence_id = sequence["sequence_id"]
+        fps, prefixes, problem = input_state(store, transform, sequence, derived)
+        if problem:
+            report.blocked[sequence_id] = problem
+            continue
+        fp = fingerprint(transform.name, transform.version, params, fps)
+        key = (sequence_id, transform.name)
+        if (not force and key in derived.index and derived.loc[key, "status"] == "done"
+                and derived.loc[key, "fingerprint"] == fp):
+            report.up_to_date.append(sequence_id)
+            continue
+        tasks.append(TaskSpec(
+            store_url=store.url, storage_options=store.storage_options,
+            transform=transform.name, params=dict(params), sequence_id=sequence_id,
+            sequence=_plain(sequence), frames=frame_lists.get(sequence_id, []),
+            input_prefixes=prefixes, input_fingerprints=fps,
+            output_prefix=store.new_array_prefix(sequence_id, transform.name, fp[:16]),
+            fingerprint=fp))
+    return tasks, report
+
+
+def _plain(row: Mapping[str, Any]) -> dict:
+    """A catalogue row with numpy/pandas scalars turned into plain Python."""
+    def convert(value):
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        if isinstance(value, (np.generic,)):
+            return value.item()
+        if isinstance(value, pd.Timestamp):
+            return value.isoformat()
+        return value
+    return {k: convert(v) for k, v in row.items()}
+
+
+def _derived_rows(transform: Transform, specs: Mapping[str, TaskSpec],
+                  results: Iterable[TaskResult]) -> pd.DataFrame:
+    now = pd.Timestamp.now(tz="UTC")
+    rows = []
+    for result in results:
+        spec = specs[result.sequence_id]
+        rows.append({
+            "sequence_id": result.sequence_id, "step": transform.name,
+            "array_path": result.output_prefix, "fingerprint": result.fingerprint,
+            "input_fingerprints": [f"{k}:{v}" for k, v in sorted(spec.input_fingerprints.items())],
+            "params_json": json.dumps(spec.params, sort_keys=True),
+            "code_version": __version__, "created_at": now,
+            "status": result.status, "error": result.error,
+            "summary_json": json.dumps(result.summary, sort_keys=True, default=str),
+        })
+    return pd.DataFrame(rows)
+
+
+def _executor_iter(tasks: list[TaskSpec], executor: str, workers: int,
+                   scheduler: str | None, dask_local: int | None):
+    """Yield TaskResults as tasks finish, on the chosen executor."""
+    if scheduler or dask_local:
+        yield from _dask_iter(tasks, scheduler, dask_local)
+    elif executor == "serial" or workers <= 1 or len(tasks) <= 1:
+        for spec in tasks:
+            yield execute_task(spec)
+    elif executor == "process":
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(execute_task, spec) for spec in tasks]
+            for future in as_completed(futures):
+                yield future.result()
+    else:
+        raise ParameterError(f"unknown executor {executor!r}: serial, process or dask")
+
+
+def _dask_iter(tasks, scheduler, dask_local):
+    from distributed import Client, LocalCluster, as_completed as dask_completed
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler, timeout="30s")
+    else:
+        cluster = LocalCluster(n_workers=int(dask_local), threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futures = [client.submit(execute_task, spec, pure=False, retries=2,
+                                 key=f"{spec.transform}-{spec.fingerprint[:12]}-{i}")
+                   for i, spec in enumerate(tasks)]
+        for future in dask_completed(futures):
+            yield future.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run(store, transform: Transform | str, *, where=None, params: Mapping | None = None,
+        force: bool = False, executor: str = "process", workers: int = 2,
+        scheduler: str | None = None, dask_local: int | None = None,
+        progress: bool = True, commit_every_s: float = 5.0) -> RunReport:
+    """Run a transform over the catalogue rows that ``where`` selects.
+
+    Parameters
+    ----------
+    store : d3dfacs.store.Store
+        Opened for writing.
+    transform : Transform or str
+        A transform or its registered name (``d3dfacs.transforms.available()``).
+    where : str, dict or DataFrame, optional
+        A FACS string (sequences with all of these codes), keyword arguments
+        for :meth:`Store.sequences`, or a selection of ``sequences`` rows.
+    params : dict, optional
+        Parameter values; validated before any work starts.
+    force : bool
+        Recompute even what is up to date.
+    executor : {"process", "serial"}
+        Local processes (the default, ``workers`` of them) or in-process.
+    scheduler : str, optional
+        A Dask scheduler address (``tcp://host:port``): run there instead.
+    dask_local : int, optional
+        Start a Dask ``LocalCluster`` with this many worker processes.
+    progress : bool
+        Show sequences done, frames per second and the time left.
+    commit_every_s : float
+        Commit finished results to the catalogue at least this often.
+
+    Returns
+    -------
+    RunReport
+    """
+    from . import get_transform
+
+    transform = get_transform(transform) if isinstance(transform, str) else transform
+    resolved = transform.resolve_params(params)
+    if executor not in ("process", "serial"):
+        raise ParameterError(f"unknown executor {executor!r}: serial or process "
+                             "(or give scheduler= / dask_local= for Dask)")
+    tasks, report = plan(store, transform, resolved, where, force)
+    specs = {spec.sequence_id: spec for spec in tasks}
+    started = time.perf_counter()
+    pending: list[TaskResult] = []
+    last_commit = time.monotonic()
+    bar = _progress_bar(len(tasks), transform.name, progress)
+    try:
+        for result in _executor_iter(tasks, executor, workers, scheduler, dask_local):
+            pending.append(result)
+            _record(report, result)
+            bar.update(1)
+            bar.set_postfix_str(f"{report.frames / max(time.perf_counter() - started, 1e-9):.1f} frames/s")
+            if time.monotonic() - last_commit >= commit_every_s:
+                _commit(store, transform, specs, pending)
+                pending, last_commit = [], time.monotonic()
+    finally:
+        if pending:
+            _commit(store, transform, specs, pending)
+        bar.close()
+    report.seconds = time.perf_counter() - started
+    return report
+
+
+def _record(report: RunReport, result: TaskResult) -> None:
+    if result.status == "done":
+        report.computed.append(result.sequence_id)
+        report.frames += int(result.summary.get("n_frames", 0))
+    else:
+        report.failed[result.sequence_id] = result.error.splitlines()[0] if result.error else "failed"
+
+
+def _commit(store, transform: Transform, specs, results: list[TaskResult]) -> None:
+    rows = _derived_rows(transform, specs, results)
+    store.replace_derived(rows, message=f"{transform.name}: {len(rows)} sequence(s)")
+
+
+def _progress_bar(total: int, label: str, enabled: bool):
+    from tqdm.auto import tqdm
+    return tqdm(total=total, desc=label, unit="seq", disable=not enabled or total == 0,
+                dynamic_ncols=True)
