@@ -1,0 +1,389 @@
+"""Principal component analysis that streams blocks of rows.
+
+The full D3DFACS corpus is ~47K frames x 90K coordinates: 17 GB as float32,
+twice that as float64, so the PCA models of the paper's eq. 3 are built
+from blocks read one at a time (from a Zarr array on disk, typically).
+Three methods are offered; all keep memory at ``O(block x d + k x d)``
+except ``"gram"``, which also holds the ``n x n`` Gram matrix.
+
+``"randomized"`` (the default for more than ``GRAM_MAX_SAMPLES`` rows)
+    Subspace iteration on the covariance ``C = Xcᵀ Xc`` (Halko, Martinsson
+    & Tropp 2011, Alg. 4.4, run on the ``d``-side so that nothing grows
+    with the number of rows): pass 1 computes the mean together with
+    ``C Ω`` for a Gaussian ``Ω`` (``d x l``) using a provisional centre
+    and an exact rank-one correction; each further pass computes
+    ``Z = C Q = Σ_b Xc_bᵀ (Xc_b Q)`` and re-orthonormalises. The last pass
+    ends with a Rayleigh-Ritz step on ``Qᵀ C Q``. ``1 + n_iter`` passes
+    over the data, all products in ``dtype`` (float32 by default) and
+    accumulated in float64.
+``"gram"``
+    Exact: the ``n x n`` Gram matrix ``Xc Xcᵀ`` accumulated block pair by
+    block pair, its eigendecomposition, then one pass for the components.
+    Reads blocks ``O(n_blocks²)`` times, so only for small ``n``.
+``"incremental"``
+    :class:`sklearn.decomposition.IncrementalPCA` fed by ``partial_fit``
+    (Ross et al. 2008); one pass, but an SVD of ``(k + b) x d`` per block.
+
+``benchmarks/bench_model.py`` measures them against each other and against
+an in-memory ``numpy.linalg.svd``.
+"""
+from __future__ import annotations
+
+import itertools
+import warnings
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .errors import ParameterError
+
+__all__ = ["PCAResult", "streaming_pca", "iter_blocks", "dense_pca", "components_for_variance",
+           "GRAM_MAX_SAMPLES", "METHODS"]
+
+Blocks = Callable[[], Iterator[np.ndarray]]
+METHODS = ("auto", "gram", "randomized", "incremental")
+# Above this many rows "auto" switches from the exact Gram method (n² memory,
+# n_blocks² reads) to randomized subspace iteration.
+GRAM_MAX_SAMPLES = 1024
+
+
+def iter_blocks(source, block_size: int = 256) -> Blocks:
+    """A re-iterable block reader over an array-like of rows (or frames).
+
+    Parameters
+    ----------
+    source : numpy array, zarr array or callable
+        Anything sliceable along its first axis (``source[i:j]``), such as a
+        Zarr array on disk. A callable is returned unchanged: it must
+        return a fresh iterator of blocks each time it is called.
+    block_size : int
+        Rows per block. For a Zarr array, a multiple of its chunk length
+        avoids decoding chunks twice.
+
+    Returns
+    -------
+    callable
+        ``blocks()`` yields ``source[i:i + block_size]`` as numpy arrays.
+    """
+    if callable(source):
+        return source
+    if int(block_size) < 1:
+        raise ParameterError(f"block_size must be >= 1, got {block_size}")
+    if not hasattr(source, "shape") or not hasattr(source, "__getitem__"):
+        source = np.asarray(source)
+    n = int(source.shape[0])
+    block_size = int(block_size)
+
+    def blocks() -> Iterator[np.ndarray]:
+        for start in range(0, n, block_size):
+            yield np.asarray(source[start:start + block_size])
+
+    return blocks
+
+
+@dataclass
+class PCAResult:
+    """A PCA basis (the paper's eq. 3 ``x = mean + Pᵀ b`` with P's rows here).
+
+    Attributes
+    ----------
+    mean : (d,) float64
+    components : (k, d) float array
+        Orthonormal rows, ordered by decreasing eigenvalue; each row's
+        largest-magnitude entry is positive (a deterministic sign).
+    eigenvalues : (k,) float64
+        Variance along each component (``ddof=1``), in data units squared.
+    explained_variance_ratio : (k,) float64
+        ``eigenvalues / total_variance``.
+    n_samples : int
+    total_variance : float
+        Sum of the per-coordinate variances (``ddof=1``): the trace of the
+        covariance, known exactly even when only ``k`` components were kept.
+    method : str
+    """
+
+    mean: np.ndarray
+    components: np.ndarray
+    eigenvalues: np.ndarray
+    explained_variance_ratio: np.ndarray
+    n_samples: int
+    total_variance: float
+    method: str
+
+    @property
+    def n_components(self) -> int:
+        return int(self.components.shape[0])
+
+
+def components_for_variance(ratio: np.ndarray, variance_kept: float) -> int:
+    """Fewest leading components whose ratios sum to at least ``variance_kept``."""
+    cumulative = np.cumsum(ratio)
+    k = int(np.searchsorted(cumulative, variance_kept - 1e-12) + 1)
+    return min(k, len(ratio))
+
+
+def _flip_signs(components: np.ndarray) -> np.ndarray:
+    rows = np.arange(components.shape[0])
+    signs = np.sign(components[rows, np.argmax(np.abs(components), axis=1)])
+    signs[signs == 0] = 1
+    return components * signs[:, None].astype(components.dtype)
+
+
+def _rows(block: np.ndarray, dtype) -> np.ndarray:
+    block = np.asarray(block)
+    return block.reshape(block.shape[0], -1).astype(dtype, copy=False)
+
+
+def _finish(mean, components, eigenvalues, total_variance, n, method, n_components,
+            variance_kept, dtype) -> PCAResult:
+    keep = eigenvalues > max(eigenvalues.max(initial=0.0), 0.0) * 1e-12
+    components, eigenvalues = components[keep], eigenvalues[keep]
+    ratio = eigenvalues / total_variance if total_variance > 0 else np.zeros_like(eigenvalues)
+    k = len(eigenvalues)
+    if n_components is not None:
+        k = min(k, n_components)
+    elif variance_kept is not None:
+        k = components_for_variance(ratio, variance_kept)
+        if ratio[:k].sum() < variance_kept - 1e-9:
+            warnings.warn(f"the {k} components computed keep {ratio[:k].sum():.4f} of the "
+                          f"variance, less than variance_kept={variance_kept}; raise "
+                          "max_components", RuntimeWarning, stacklevel=3)
+    components = _flip_signs(np.asarray(components[:k], dtype=np.float64)).astype(dtype)
+    return PCAResult(mean=mean, components=components, eigenvalues=eigenvalues[:k],
+                     explained_variance_ratio=ratio[:k], n_samples=int(n),
+                     total_variance=float(total_variance), method=method)
+
+
+def _mean_pass(blocks: Blocks) -> tuple[np.ndarray, int, float]:
+    """Mean, count and total variance, with a provisional centre for accuracy."""
+    centre = total = None
+    n, sumsq = 0, 0.0
+    for block in blocks():
+        x = _rows(block, np.float64)
+        if centre is None:
+            centre = x.mean(axis=0)
+            total = np.zeros_like(centre)
+        x = x - centre
+        total += x.sum(axis=0)
+        sumsq += float(np.einsum("ij,ij->", x, x))
+        n += x.shape[0]
+    if centre is None:
+        raise ParameterError("streaming_pca got no data (the block iterator was empty)")
+    delta = total / n
+    return centre + delta, n, sumsq - n * float(delta @ delta)
+
+
+def _randomized(blocks, n_components, dtype, seed, n_iter, oversample):
+    rng = np.random.default_rng(seed)
+    centre = centre_t = total = z = omega = None
+    n, sumsq = 0, 0.0
+    for block in blocks():
+        x = _rows(block, dtype)
+        if centre is None:
+            # A provisional centre (the first block's mean) keeps the float32
+            # products well conditioned before the true mean is known.
+            centre = x.astype(np.float64).mean(axis=0)
+            centre_t = centre.astype(dtype)
+            width = min(x.shape[1], n_components + oversample)
+            omega = rng.standard_normal((x.shape[1], width)).astype(dtype)
+            total = np.zeros(x.shape[1])
+            z = np.zeros((x.shape[1], width))
+        x = x - centre_t
+        z += x.T @ (x @ omega)
+        total += x.sum(axis=0, dtype=np.float64)
+        sumsq += float(np.einsum("ij,ij->", x, x, dtype=np.float64))
+        n += x.shape[0]
+    if centre is None:
+        raise ParameterError("streaming_pca got no data (the block iterator was empty)")
+    delta = total / n
+    mean = centre + delta
+    total_ss = sumsq - n * float(delta @ delta)
+    # C Ω for the true centre: Xcᵀ Xc = Dᵀ D - n δ δᵀ with D = X - provisional centre.
+    z -= n * np.outer(delta, delta @ omega.astype(np.float64))
+    if n < 2:
+        raise ParameterError("streaming_pca needs at least 2 samples")
+    q, _ = np.linalg.qr(z)
+    mean_t = mean.astype(dtype)
+    for iteration in range(max(n_iter, 1)):
+        q_t = q.astype(dtype)
+        z = np.zeros_like(q)
+        for block in blocks():
+            x = _rows(block, dtype) - mean_t
+            z += x.T @ (x @ q_t)
+        if iteration < max(n_iter, 1) - 1:
+            q, _ = np.linalg.qr(z)
+    # Rayleigh-Ritz on the last basis: Qᵀ C Q = Qᵀ Z.
+    h = q.T @ z
+    theta, w = np.linalg.eigh((h + h.T) / 2)
+    order = np.argsort(theta)[::-1]
+    theta, w = theta[order], w[:, order]
+    components = (q @ w).T[:min(n_components, q.shape[1])]
+    eigenvalues = np.clip(theta[:components.shape[0]], 0, None) / (n - 1)
+    return mean, components, eigenvalues, total_ss / (n - 1), n
+
+
+def _gram(blocks, dtype):
+    mean, n, total_ss = _mean_pass(blocks)
+    if n < 2:
+        raise ParameterError("streaming_pca needs at least 2 samples")
+    if n > 4 * GRAM_MAX_SAMPLES:
+        warnings.warn(f"method='gram' with {n} samples needs a {n}x{n} matrix and "
+                      "reads the data n_blocks² times; 'randomized' is faster",
+                      RuntimeWarning, stacklevel=3)
+    mean_t = mean.astype(dtype)
+    gram = np.zeros((n, n))
+    offsets = [0]
+    for i, block_i in enumerate(blocks()):
+        xi = _rows(block_i, dtype) - mean_t
+        a = offsets[-1]
+        offsets.append(a + xi.shape[0])
+        b = offsets[-1]
+        start = a
+        for block_j in itertools.islice(blocks(), i, None):
+            xj = _rows(block_j, dtype) - mean_t
+            g = (xi @ xj.T).astype(np.float64)
+            gram[a:b, start:start + xj.shape[0]] = g
+            gram[start:start + xj.shape[0], a:b] = g.T
+            start += xj.shape[0]
+    lam, u = np.linalg.eigh(gram)
+    order = np.argsort(lam)[::-1]
+    lam, u = np.clip(lam[order], 0, None), u[:, order]
+    rank = int(np.sum(lam > lam[0] * 1e-10)) if lam[0] > 0 else 0
+    lam, u = lam[:rank], u[:, :rank]
+    components = np.zeros((rank, mean.shape[0]))
+    for block, (a, b) in zip(blocks(), itertools.pairwise(offsets)):
+        x = _rows(block, dtype) - mean_t
+        components += (u[a:b].T.astype(dtype) @ x).astype(np.float64)
+    components /= np.sqrt(lam)[:, None]
+    return mean, components, lam / (n - 1), total_ss / (n - 1), n
+
+
+def _incremental(blocks, n_components, seed):
+    from sklearn.decomposition import IncrementalPCA
+
+    model = IncrementalPCA(n_components=n_components)
+    pending: list[np.ndarray] = []
+    rows = 0
+    n = 0
+    for block in blocks():
+        x = _rows(block, np.float32)
+        pending.append(x)
+        rows += x.shape[0]
+        # partial_fit needs at least n_components rows per call
+        if rows >= n_components:
+            model.partial_fit(np.concatenate(pending))
+            n += rows
+            pending, rows = [], 0
+    if pending:
+        tail = np.concatenate(pending)
+        if n == 0:
+            model = IncrementalPCA(n_components=min(n_components, tail.shape[0]))
+        if tail.shape[0] >= model.n_components or n == 0:
+            model.partial_fit(tail)
+            n += tail.shape[0]
+        else:
+            raise ParameterError(f"incremental PCA: the last {tail.shape[0]} rows are fewer "
+                                 f"than n_components={model.n_components}; use blocks of "
+                                 "at least n_components rows")
+    if n == 0:
+        raise ParameterError("streaming_pca got no data (the block iterator was empty)")
+    total = float(np.sum(model.var_)) * n / (n - 1)
+    return (model.mean_.astype(np.float64), model.components_.astype(np.float64),
+            model.explained_variance_.astype(np.float64), total, n)
+
+
+def streaming_pca(blocks, *, n_components: int | None = None,
+                  variance_kept: float | None = None, method: str = "auto",
+                  dtype=np.float32, seed: int = 0, n_iter: int = 4, oversample: int = 10,
+                  max_components: int = 256, block_size: int = 256) -> PCAResult:
+    """PCA of rows that arrive in blocks.
+
+    Parameters
+    ----------
+    blocks : callable, or (n_samples, ...) array-like
+        ``blocks()`` returns a fresh iterator of ``(b, ...)`` arrays each time
+        it is called (each block is flattened to ``(b, d)`` rows; all blocks
+        must flatten to the same ``d``). A numpy or Zarr array is read
+        ``block_size`` rows at a time.
+    n_components : int, optional
+        Components to keep.
+    variance_kept : float in (0, 1], optional
+        Keep the fewest components explaining this share of the variance
+        (used when ``n_components`` is None). With neither, every component
+        computed is kept (all for ``"gram"``; ``max_components`` otherwise).
+    method : {"auto", "gram", "randomized", "incremental"}
+        ``"auto"`` is ``"gram"`` up to ``GRAM_MAX_SAMPLES`` rows, else
+        ``"randomized"``; see the module docstring.
+    dtype : numpy dtype
+        Precision of the block products (float32 halves memory and roughly
+        doubles speed; sums are accumulated in float64) and of the returned
+        components.
+    seed : int
+        Seed of the random test matrix (``"randomized"``).
+    n_iter : int
+        Passes of subspace iteration after the first (``"randomized"``).
+    oversample : int
+        Extra basis vectors beyond the components wanted (``"randomized"``).
+    max_components : int
+        Upper bound on the components computed when ``n_components`` is None.
+    block_size : int
+        Rows per block when ``blocks`` is an array.
+
+    Returns
+    -------
+    PCAResult
+
+    Raises
+    ------
+    ParameterError
+        For a bad option, no data, or fewer than 2 samples.
+    """
+    if method not in METHODS:
+        raise ParameterError(f"method must be one of {METHODS}, got {method!r}")
+    if n_components is not None and int(n_components) < 1:
+        raise ParameterError(f"n_components must be >= 1, got {n_components}")
+    if variance_kept is not None and not 0 < variance_kept <= 1:
+        raise ParameterError(f"variance_kept must be in (0, 1], got {variance_kept}")
+    if n_iter < 0 or oversample < 0 or max_components < 1:
+        raise ParameterError("n_iter and oversample must be >= 0 and max_components >= 1")
+    n_rows = None
+    if not callable(blocks):
+        n_rows = int(np.shape(blocks)[0]) if hasattr(blocks, "shape") else len(blocks)
+    blocks = iter_blocks(blocks, block_size)
+    if method == "auto":
+        if n_rows is None:
+            n_rows = sum(np.shape(b)[0] for b in blocks())
+        method = "gram" if n_rows <= GRAM_MAX_SAMPLES else "randomized"
+    wanted = int(n_components) if n_components is not None else int(max_components)
+    if method == "gram":
+        mean, comps, eig, total, n = _gram(blocks, dtype)
+    elif method == "randomized":
+        mean, comps, eig, total, n = _randomized(blocks, wanted, dtype, seed, n_iter, oversample)
+    else:
+        mean, comps, eig, total, n = _incremental(blocks, wanted, seed)
+    return _finish(mean, comps, eig, total, n, method,
+                   None if n_components is None else int(n_components),
+                   variance_kept, dtype)
+
+
+def dense_pca(x: np.ndarray, *, n_components: int | None = None) -> PCAResult:
+    """Reference PCA of an in-memory matrix by ``numpy.linalg.svd``.
+
+    Parameters
+    ----------
+    x : (n_samples, ...) float array
+        Flattened to ``(n_samples, d)``; copied to float64.
+    n_components : int, optional
+    """
+    x = np.asarray(x, dtype=np.float64)
+    x = x.reshape(x.shape[0], -1)
+    n = x.shape[0]
+    if n < 2:
+        raise ParameterError("dense_pca needs at least 2 samples")
+    mean = x.mean(axis=0)
+    xc = x - mean
+    _, s, vt = np.linalg.svd(xc, full_matrices=False)
+    eig = s ** 2 / (n - 1)
+    total = float(np.einsum("ij,ij->", xc, xc)) / (n - 1)
+    return _finish(mean, vt, eig, total, n, "dense", n_components, None, np.float64)
