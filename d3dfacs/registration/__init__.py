@@ -1,0 +1,30 @@
+"""Non-rigid registration of UV sequences (the paper's Section 4.2, Steps 2-3).
+
+Plain functions over numpy arrays:
+
+- :mod:`.warp` -- warp fields: ``resample``, ``compose``, ``identity_warp``,
+  ``invert_warp``, ``fold_mask``, ``count_folds``.
+- :mod:`.tps` -- thin-plate splines: ``fit_tps``, ``evaluate_tps``,
+  ``dense_tps_warp``.
+- :mod:`.flow` -- dense pyramidal Lucas-Kanade (``dense_lk``) and the
+  paper's concatenated flow (``concatenated_flow``).
+- :mod:`.aam` -- Active Appearance Model (eqs. 1-2): ``build_aam``,
+  ``fit_aam``, ``is_diverged``.
+- :mod:`.track` -- per-sequence drivers returning a ``TrackResult``:
+  ``track_lk``, ``track_lk_tps``, ``track_aam_tps``, ``track_aam_flow``,
+  plus ``select_neutral`` and ``register_to_template``.
+
+Warp convention: a warp from frame t to the neutral frame is a
+``(rows, cols, 2)`` float32 field over the neutral frame's pixels giving the
+``(x, y)`` position in frame t of the same skin point. Approximations and
+measured error bounds are in ``schemas/registration.md``.
+"""
+from __future__ import annotations
+
+from .tps import TpsModel, dense_tps_warp, evaluate_tps, fit_tps
+from .warp import (compose, count_folds, fold_mask, identity_warp, invert_warp,
+                   jacobian_determinant, resample)
+
+__all__ = ["TpsModel", "compose", "count_folds", "dense_tps_warp", "evaluate_tps",
+           "fit_tps", "fold_mask", "identity_warp", "invert_warp",
+           "jacobian_determinant", "resample"]

@@ -1,0 +1,211 @@
+"""Dense warp fields: resampling, composition, inversion and fold detection.
+
+A warp field from frame ``a`` to frame ``b`` is a ``(rows, cols, 2)``
+float32 array over the pixels of ``b``: ``warp[row, col] = (x, y)`` is the
+position in ``a`` showing the same skin point as pixel ``(col, row)`` of
+``b``. ``cv2.remap(image_a, warp[..., 0], warp[..., 1])`` therefore
+resamples ``a`` into ``b``'s pixel grid. Pixel centres sit at integer
+``(x, y) = (col, row)`` (``schemas/conventions.md``).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..errors import ParameterError
+
+_INTERPOLATION = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR,
+                  "cubic": cv2.INTER_CUBIC}
+_BORDER = {"constant": cv2.BORDER_CONSTANT, "replicate": cv2.BORDER_REPLICATE,
+           "reflect": cv2.BORDER_REFLECT_101}
+# cv2.remap takes at most 4 channels and these depths.
+_REMAP_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
+
+
+def check_warp(warp: np.ndarray, name: str = "warp") -> np.ndarray:
+    """Return ``warp`` as a float32 ``(rows, cols, 2)`` array or raise."""
+    warp = np.asarray(warp)
+    if warp.ndim != 3 or warp.shape[2] != 2:
+        raise ParameterError(f"{name}: expected a (rows, cols, 2) warp field, "
+                             f"got shape {warp.shape}")
+    return np.ascontiguousarray(warp, dtype=np.float32)
+
+
+def identity_warp(shape: tuple[int, int]) -> np.ndarray:
+    """The warp that maps every pixel onto itself.
+
+    Parameters
+    ----------
+    shape : (rows, cols)
+
+    Returns
+    -------
+    (rows, cols, 2) float32
+        ``warp[r, c] = (c, r)``.
+    """
+    rows, cols = int(shape[0]), int(shape[1])
+    y, x = np.mgrid[0:rows, 0:cols].astype(np.float32)
+    return np.stack([x, y], axis=-1)
+
+
+def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linear",
+             border: str = "constant", fill: float = 0.0) -> np.ndarray:
+    """Resample ``image`` (frame ``a``) into the pixel grid of ``warp`` (frame ``b``).
+
+    Parameters
+    ----------
+    image : (rows_a, cols_a[, channels]) array
+        uint8 RGB, float32 xyz (mm), bool masks, or any numeric array.
+    warp : (rows_b, cols_b, 2) float
+        Positions in ``image`` (``(x, y)`` px) of every output pixel.
+    interpolation : {"linear", "nearest", "cubic"}
+    border : {"constant", "replicate", "reflect"}
+        What lies outside ``image``; ``"constant"`` uses ``fill``.
+    fill : float
+        Outside value for ``border="constant"`` (ignored for masks, which
+        are False outside).
+
+    Returns
+    -------
+    (rows_b, cols_b[, channels]) array of ``image``'s dtype
+        A bool mask comes back as the pixels whose linearly interpolated
+        mask value is at least 0.5.
+
+    Notes
+    -----
+    ``cv2.remap`` quantises sub-pixel positions to 1/32 px for the linear
+    and cubic kernels; intensities therefore carry up to ~1/64 px of
+    position error, far below the registration errors measured here.
+    """
+    warp = check_warp(warp)
+    if interpolation not in _INTERPOLATION:
+        raise ParameterError(f"interpolation must be one of {sorted(_INTERPOLATION)}, "
+                             f"got {interpolation!r}")
+    if border not in _BORDER:
+        raise ParameterError(f"border must be one of {sorted(_BORDER)}, got {border!r}")
+    image = np.asarray(image)
+    if image.ndim not in (2, 3):
+        raise ParameterError(f"image: expected (rows, cols[, channels]), got shape {image.shape}")
+    if image.dtype == bool:
+        values = resample(image.astype(np.float32), warp, interpolation=interpolation,
+                          border=border, fill=0.0)
+        return values >= 0.5
+    dtype = image.dtype
+    work = image if dtype.type in _REMAP_DTYPES else image.astype(np.float64)
+    flags = dict(interpolation=_INTERPOLATION[interpolation], borderMode=_BORDER[border],
+                 borderValue=(fill, fill, fill, fill))
+    if work.ndim == 3 and work.shape[2] > 4:
+        out = np.stack([cv2.remap(np.ascontiguousarray(work[..., k]), warp[..., 0],
+                                  warp[..., 1], **flags)
+                        for k in range(work.shape[2])], axis=-1)
+    else:
+        out = cv2.remap(np.ascontiguousarray(work), warp[..., 0], warp[..., 1], **flags)
+        if work.ndim == 3 and out.ndim == 2:  # OpenCV drops a singleton channel axis
+            out = out[..., None]
+    return out.astype(dtype, copy=False)
+
+
+def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:
+    """Chain two warps into the warp from ``a`` to ``c``.
+
+    Parameters
+    ----------
+    warp_a_to_b : (rows_b, cols_b, 2) float
+        Over ``b``'s pixels, positions in ``a``.
+    warp_b_to_c : (rows_c, cols_c, 2) float
+        Over ``c``'s pixels, positions in ``b``.
+
+    Returns
+    -------
+    (rows_c, cols_c, 2) float32
+        ``out[p] = warp_a_to_b(warp_b_to_c[p])``, interpolated bilinearly.
+        Beyond ``b``'s edge the displacement of ``warp_a_to_b`` is held
+        constant (replicated), so composing with the identity is exact and
+        points just outside do not collapse to zero.
+    """
+    warp_a_to_b = check_warp(warp_a_to_b, "warp_a_to_b")
+    warp_b_to_c = check_warp(warp_b_to_c, "warp_b_to_c")
+    displacement = warp_a_to_b - identity_warp(warp_a_to_b.shape[:2])
+    moved = resample(displacement, warp_b_to_c, border="replicate")
+    return warp_b_to_c + moved
+
+
+def invert_warp(warp: np.ndarray, *, iterations: int = 20) -> np.ndarray:
+    """Approximate inverse of a smooth warp by fixed-point iteration.
+
+    If ``warp`` maps ``b``'s pixels into ``a`` (``w(p) = p + d(p)``), the
+    result maps ``a``'s pixels (same grid size) into ``b``: ``v(q)`` with
+    ``w(v(q)) = q``, found by ``v <- q - d(v)``. This converges when the
+    displacement's Jacobian has norm below 1 (no folds, moderate strain).
+
+    Parameters
+    ----------
+    warp : (rows, cols, 2) float
+    iterations : int
+
+    Returns
+    -------
+    (rows, cols, 2) float32
+    """
+    warp = check_warp(warp)
+    grid = identity_warp(warp.shape[:2])
+    displacement = warp - grid
+    inverse = grid - displacement
+    for _ in range(int(iterations)):
+        inverse = grid - resample(displacement, inverse, border="replicate")
+    return inverse
+
+
+def jacobian_determinant(warp: np.ndarray) -> np.ndarray:
+    """Jacobian determinant of the mapping ``p -> warp[p]`` by forward differences.
+
+    Parameters
+    ----------
+    warp : (rows, cols, 2) float
+
+    Returns
+    -------
+    (rows, cols) float64
+        ``det [[dX/dx, dX/dy], [dY/dx, dY/dy]]`` at each pixel, using the
+        difference to the next column/row (the last column/row repeats the
+        previous difference). 1 for the identity; <= 0 where the mapping
+        folds over itself.
+    """
+    warp = np.asarray(check_warp(warp), dtype=np.float64)
+    if warp.shape[0] < 2 or warp.shape[1] < 2:
+        return np.ones(warp.shape[:2])
+    d_dx = np.diff(warp, axis=1, append=warp[:, -1:] * 2 - warp[:, -2:-1])
+    d_dy = np.diff(warp, axis=0, append=warp[-1:] * 2 - warp[-2:-1])
+    return d_dx[..., 0] * d_dy[..., 1] - d_dy[..., 0] * d_dx[..., 1]
+
+
+def fold_mask(warp: np.ndarray) -> np.ndarray:
+    """Pixels where the warp folds (Jacobian determinant <= 0).
+
+    Returns
+    -------
+    (rows, cols) bool
+    """
+    return jacobian_determinant(warp) <= 0.0
+
+
+def count_folds(warp: np.ndarray, mask: np.ndarray | None = None) -> int:
+    """Number of folded pixels, optionally only inside ``mask``.
+
+    Parameters
+    ----------
+    warp : (rows, cols, 2) float
+    mask : (rows, cols) bool, optional
+
+    Returns
+    -------
+    int
+    """
+    folds = fold_mask(warp)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != folds.shape:
+            raise ParameterError(f"mask shape {mask.shape} does not match warp "
+                                 f"shape {folds.shape}")
+        folds &= mask
+    return int(np.count_nonzero(folds))
