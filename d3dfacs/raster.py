@@ -10,37 +10,102 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .errors import ParameterError
+
 # Pixels exactly on a shared edge belong to both triangles; the later face
 # wins. A small tolerance keeps pixels on an edge from falling through the
-# crack between two triangles because of rounding.
+# crack between two triangles because of rounding (the weights are
+# normalised, so the tolerance is relative to the triangle's size).
 _EDGE_EPS = 1e-9
+
+# Twice the signed area (px^2) at or below which a triangle is degenerate.
+DEGENERATE_AREA_PX2 = 1e-12
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _setup(points, faces, f, height, width):
+    """Corner coordinates, 1 / (2 * signed area) and the clipped pixel bbox.
+
+    Returns ``ok = False`` for degenerate, non-finite or off-image faces.
+    """
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    ax, ay = points[a, 0], points[a, 1]
+    bx, by = points[b, 0], points[b, 1]
+    cx, cy = points[c, 0], points[c, 1]
+    area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    # Written so that NaN or infinite corners also fail the test.
+    ok = abs(area) > DEGENERATE_AREA_PX2 and abs(area) < np.inf
+    inv_area = 1.0 / area if ok else 0.0
+    # Clip in floating point before converting, so huge coordinates cannot
+    # overflow the integer conversion.
+    x0 = int(np.ceil(max(min(ax, bx, cx), 0.0))) if ok else 0
+    x1 = int(np.floor(min(max(ax, bx, cx), width - 1.0))) if ok else -1
+    y0 = int(np.ceil(max(min(ay, by, cy), 0.0))) if ok else 0
+    y1 = int(np.floor(min(max(ay, by, cy), height - 1.0))) if ok else -1
+    return ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1
 
 
 @numba.njit(cache=True, nogil=True)
 def _rasterise(points, faces, height, width, face_index, barycentric):
     for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        ax, ay = points[a, 0], points[a, 1]
-        bx, by = points[b, 0], points[b, 1]
-        cx, cy = points[c, 0], points[c, 1]
-        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-        if not (abs(area) > 1e-12):  # degenerate, or NaN coordinates
+        ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1 = _setup(
+            points, faces, f, height, width)
+        if not ok or x0 > x1 or y0 > y1:
             continue
-        inv_area = 1.0 / area
-        x0 = max(int(np.ceil(min(ax, bx, cx))), 0)
-        x1 = min(int(np.floor(max(ax, bx, cx))), width - 1)
-        y0 = max(int(np.ceil(min(ay, by, cy))), 0)
-        y1 = min(int(np.floor(max(ay, by, cy))), height - 1)
+        # Edge functions are affine in x: step them along each row instead
+        # of re-evaluating, and restart from an exact value on every row.
+        dwa = (by - cy) * inv_area
+        dwb = (cy - ay) * inv_area
         for y in range(y0, y1 + 1):
+            fx, fy = float(x0), float(y)
+            wa = ((bx - fx) * (cy - fy) - (by - fy) * (cx - fx)) * inv_area
+            wb = ((cx - fx) * (ay - fy) - (cy - fy) * (ax - fx)) * inv_area
+            inside = False
             for x in range(x0, x1 + 1):
-                wa = ((bx - x) * (cy - y) - (by - y) * (cx - x)) * inv_area
-                wb = ((cx - x) * (ay - y) - (cy - y) * (ax - x)) * inv_area
                 wc = 1.0 - wa - wb
                 if wa >= -_EDGE_EPS and wb >= -_EDGE_EPS and wc >= -_EDGE_EPS:
+                    inside = True
                     face_index[y, x] = f
                     barycentric[y, x, 0] = wa
                     barycentric[y, x, 1] = wb
                     barycentric[y, x, 2] = wc
+                elif inside:
+                    break  # a triangle's row is one run of pixels
+                wa += dwa
+                wb += dwb
+
+
+@numba.njit(cache=True, nogil=True)
+def _rasterise_interpolate(points, faces, faces_attr, attributes, height, width,
+                           face_index, out):
+    # The same arithmetic as _rasterise followed by _interpolate, so the two
+    # paths agree bit for bit, but with no barycentric buffer.
+    channels = attributes.shape[1]
+    for f in range(faces.shape[0]):
+        ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1 = _setup(
+            points, faces, f, height, width)
+        if not ok or x0 > x1 or y0 > y1:
+            continue
+        ia, ib, ic = faces_attr[f, 0], faces_attr[f, 1], faces_attr[f, 2]
+        dwa = (by - cy) * inv_area
+        dwb = (cy - ay) * inv_area
+        for y in range(y0, y1 + 1):
+            fx, fy = float(x0), float(y)
+            wa = ((bx - fx) * (cy - fy) - (by - fy) * (cx - fx)) * inv_area
+            wb = ((cx - fx) * (ay - fy) - (cy - fy) * (ax - fx)) * inv_area
+            inside = False
+            for x in range(x0, x1 + 1):
+                wc = 1.0 - wa - wb
+                if wa >= -_EDGE_EPS and wb >= -_EDGE_EPS and wc >= -_EDGE_EPS:
+                    inside = True
+                    face_index[y, x] = f
+                    for k in range(channels):
+                        out[y, x, k] = (wa * attributes[ia, k] + wb * attributes[ib, k]
+                                        + wc * attributes[ic, k])
+                elif inside:
+                    break
+                wa += dwa
+                wb += dwb
 
 
 @numba.njit(cache=True, nogil=True)
@@ -83,12 +148,12 @@ def rasterise_faces(points_px: np.ndarray, faces: np.ndarray,
         Weights of the face's three corners at the pixel centre (zero where
         ``face_index`` is -1).
     """
-    height, width = int(shape[0]), int(shape[1])
+    height, width = _shape(shape)
+    points_px = _points(points_px)
+    faces = _faces(faces, len(points_px), "faces")
     face_index = np.full((height, width), -1, dtype=np.int32)
     barycentric = np.zeros((height, width, 3), dtype=np.float64)
-    _rasterise(np.ascontiguousarray(points_px, dtype=np.float64),
-               np.ascontiguousarray(faces, dtype=np.int64),
-               height, width, face_index, barycentric)
+    _rasterise(points_px, faces, height, width, face_index, barycentric)
     return face_index, barycentric
 
 
@@ -117,10 +182,91 @@ def interpolate(face_index: np.ndarray, barycentric: np.ndarray, faces: np.ndarr
     attributes = np.ascontiguousarray(attributes, dtype=np.float64)
     if attributes.ndim == 1:
         attributes = attributes[:, None]
+    faces = _faces(faces, len(attributes), "faces")
+    if len(faces) <= int(face_index.max(initial=-1)):
+        raise ParameterError(f"face_index refers to face {int(face_index.max())} "
+                             f"but there are only {len(faces)} faces")
     out = np.empty(face_index.shape + (attributes.shape[1],), dtype=dtype)
-    _interpolate(face_index, barycentric, np.ascontiguousarray(faces, dtype=np.int64),
-                 attributes, fill, out)
+    _interpolate(face_index, barycentric, faces, attributes, fill, out)
     return out
+
+
+def rasterise_interpolate(points_px: np.ndarray, faces: np.ndarray,
+                          faces_attr: np.ndarray, attributes: np.ndarray,
+                          shape: tuple[int, int], *, fill: float = 0.0,
+                          dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Rasterise triangles and interpolate attributes in one pass.
+
+    Equal, value for value, to :func:`rasterise_faces` followed by
+    :func:`interpolate`, but without the ``(height, width, 3)`` float64
+    barycentric buffer, so about twice as fast on paper-size frames.
+
+    Parameters
+    ----------
+    points_px : (n_points, 2) float array
+        Triangle corners as ``(x, y)`` pixels.
+    faces : (n_faces, 3) int array
+        Indices into ``points_px`` of the triangles to rasterise. Either
+        winding is accepted; degenerate triangles cover nothing.
+    faces_attr : (n_faces, 3) int array
+        Indices into ``attributes`` of the same triangles' corners (for
+        example vertex faces, when ``faces`` are texture-coordinate faces).
+    attributes : (n, channels) float array
+        Interpolated in float64 and rounded to ``dtype`` once.
+    shape : (height, width)
+    fill : float
+        Value where no face covers the pixel.
+
+    Returns
+    -------
+    face_index : (height, width) int32
+        Covering face, or -1. Where faces overlap, the later one wins.
+    values : (height, width, channels) array of ``dtype``
+    """
+    height, width = _shape(shape)
+    points_px = _points(points_px)
+    faces = _faces(faces, len(points_px), "faces")
+    attributes = np.ascontiguousarray(attributes, dtype=np.float64)
+    if attributes.ndim == 1:
+        attributes = attributes[:, None]
+    faces_attr = _faces(faces_attr, len(attributes), "faces_attr")
+    if faces_attr.shape != faces.shape:
+        raise ParameterError(f"faces_attr has shape {faces_attr.shape} but faces has "
+                             f"shape {faces.shape}; they must describe the same triangles")
+    face_index = np.full((height, width), -1, dtype=np.int32)
+    shape_out = (height, width, attributes.shape[1])
+    values = np.zeros(shape_out, dtype=dtype) if fill == 0 else np.full(shape_out, fill, dtype=dtype)
+    _rasterise_interpolate(points_px, faces, faces_attr, attributes, height, width,
+                           face_index, values)
+    return face_index, values
+
+
+def _shape(shape) -> tuple[int, int]:
+    if len(shape) != 2 or int(shape[0]) < 1 or int(shape[1]) < 1:
+        raise ParameterError(f"shape must be (height, width) with both >= 1, got {shape!r}")
+    return int(shape[0]), int(shape[1])
+
+
+def _points(points_px) -> np.ndarray:
+    points_px = np.ascontiguousarray(points_px, dtype=np.float64)
+    if points_px.ndim != 2 or points_px.shape[1] != 2:
+        raise ParameterError(f"points_px must have shape (n, 2), got {points_px.shape}")
+    return points_px
+
+
+def _faces(faces, n_points: int, name: str) -> np.ndarray:
+    """Contiguous int64 faces, checked to index ``n_points`` points.
+
+    The kernels do not bounds-check, so a bad index must be caught here.
+    """
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ParameterError(f"{name} must have shape (n_faces, 3), got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= n_points):
+        bad = int(np.flatnonzero((faces < 0).any(1) | (faces >= n_points).any(1))[0])
+        raise ParameterError(f"{name}[{bad}] = {faces[bad].tolist()} indexes outside "
+                             f"0..{n_points - 1}")
+    return faces
 
 
 def uv_to_px(uvs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -1,0 +1,415 @@
+"""UV-to-3D images, the paper's Step 1 (Section 4.1): ``I3D(u) = x``.
+
+A 3D image has the shape of the UV texture map and holds, at every pixel
+the mesh covers, the 3D point (mm) that the texture pixel is glued to. It is
+made by rasterising the mesh's *texture-coordinate* triangles in the image
+and interpolating the matching *vertex* triangles' positions
+barycentrically, so it is exact for the mesh's piecewise-linear surface.
+
+The module also fixes how 3D images are stored (:func:`image3d_array_kwargs`;
+the measurements behind the choice are in ``schemas/image3d.md``) and
+samples them back at sub-pixel positions (:func:`sample_image3d`).
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import ParameterError
+from .raster import DEGENERATE_AREA_PX2, rasterise_interpolate, uv_to_px
+
+#: The default storage precision of 3D images (mm per int16 step).
+DEFAULT_PRECISION_MM = 0.01
+
+#: Names of the default bounded-error and lossless encodings in
+#: :func:`encoding_candidates`.
+DEFAULT_ENCODING = "int16-planar-delta-lz4"
+LOSSLESS_ENCODING = "float32-planar-lz4"
+
+_INT16_MAX = 32767
+
+
+@dataclass(frozen=True)
+class Image3D:
+    """A UV-to-3D image of one mesh.
+
+    Attributes
+    ----------
+    xyz_mm : (rows, cols, 3) float32
+        Surface point at each pixel centre, mm; 0 where ``mask`` is False.
+    mask : (rows, cols) bool
+        Pixels whose centre some non-degenerate UV triangle covers.
+    face_index : (rows, cols) int32
+        The covering face (index into ``faces_v``), or -1.
+    n_degenerate_faces : int
+        Faces of zero (or non-finite) area in UV; they cover nothing.
+    n_flipped_faces : int
+        Non-degenerate faces wound against the majority in UV (folds in the
+        parameterisation); they are rasterised like the others.
+    coverage : float
+        Fraction of pixels covered, ``mask.mean()``.
+    """
+
+    xyz_mm: np.ndarray
+    mask: np.ndarray
+    face_index: np.ndarray
+    n_degenerate_faces: int
+    n_flipped_faces: int
+    coverage: float
+
+
+def uv_face_orientation(uvs: np.ndarray, faces_vt: np.ndarray,
+                        shape: tuple[int, int]) -> np.ndarray:
+    """Winding of each texture-coordinate triangle.
+
+    Parameters
+    ----------
+    uvs : (m, 2) float array
+        OBJ texture coordinates ``(s, t)``, ``t`` upward.
+    faces_vt : (n_faces, 3) int array
+    shape : (rows, cols)
+        The image the triangles will be rasterised in; the degenerate test
+        is made in its pixels, as the rasteriser makes it.
+
+    Returns
+    -------
+    (n_faces,) int8
+        +1 for counter-clockwise in ``(s, t)`` (the OBJ convention for a face
+        seen from outside), -1 for clockwise, 0 for degenerate (twice the
+        area at most ``DEGENERATE_AREA_PX2`` px^2, or a non-finite corner).
+    """
+    points_px = uv_to_px(uvs, shape)
+    p = points_px[np.asarray(faces_vt, dtype=np.int64)]
+    area2_px = ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0]))
+    ok = (np.abs(area2_px) > DEGENERATE_AREA_PX2) & np.isfinite(area2_px)
+    # Pixel y runs down while t runs up, so the pixel-space sign is reversed.
+    return np.where(ok, -np.sign(area2_px), 0).astype(np.int8)
+
+
+def mesh_to_image3d(vertices_mm: np.ndarray, uvs: np.ndarray, faces_v: np.ndarray,
+                    faces_vt: np.ndarray | None, shape: tuple[int, int]) -> Image3D:
+    """Make the UV-to-3D image of a textured triangle mesh.
+
+    Parameters
+    ----------
+    vertices_mm : (n, 3) float array
+        Vertex positions, mm.
+    uvs : (m, 2) float array
+        OBJ texture coordinates ``(s, t)`` in [0, 1], ``t`` upward. Pixel
+        ``[row, col]`` samples ``s = (col + 0.5) / cols``,
+        ``t = 1 - (row + 0.5) / rows`` (``schemas/conventions.md``).
+    faces_v : (n_faces, 3) int array
+        Vertex indices of each triangle.
+    faces_vt : (n_faces, 3) int array or None
+        Texture-coordinate indices of the same triangles; they differ from
+        ``faces_v`` at seams, where one vertex has several ``vt``. ``None``
+        means the OBJ has one ``vt`` per vertex (``faces_vt = faces_v``).
+    shape : (rows, cols)
+        UV image size, e.g. ``(1024, 1280)``.
+
+    Returns
+    -------
+    Image3D
+
+    Notes
+    -----
+    A pixel centre on an edge shared by two triangles belongs to both and
+    the later face is kept; both give the same point when the edge's
+    vertices are shared in ``faces_v``. Where UV triangles overlap (flipped
+    faces fold the parameterisation over itself) the later face wins, too.
+    """
+    vertices_mm = np.asarray(vertices_mm, dtype=np.float64)
+    uvs = np.asarray(uvs, dtype=np.float64)
+    if vertices_mm.ndim != 2 or vertices_mm.shape[1] != 3:
+        raise ParameterError(f"vertices_mm must have shape (n, 3), got {vertices_mm.shape}")
+    if uvs.ndim != 2 or uvs.shape[1] != 2:
+        raise ParameterError(f"uvs must have shape (m, 2), got {uvs.shape}")
+    faces_v = np.asarray(faces_v, dtype=np.int64)
+    faces_vt = faces_v if faces_vt is None else np.asarray(faces_vt, dtype=np.int64)
+    if faces_vt.shape != faces_v.shape:
+        raise ParameterError(f"faces_vt has shape {faces_vt.shape} but faces_v has shape "
+                             f"{faces_v.shape}; they must list the same triangles")
+    face_index, xyz_mm = rasterise_interpolate(uv_to_px(uvs, shape), faces_vt, faces_v,
+                                               vertices_mm, shape)
+    winding = uv_face_orientation(uvs, faces_vt, shape)
+    n_ccw, n_cw = int((winding > 0).sum()), int((winding < 0).sum())
+    mask = face_index >= 0
+    return Image3D(
+        xyz_mm=xyz_mm,
+        mask=mask,
+        face_index=face_index,
+        n_degenerate_faces=int((winding == 0).sum()),
+        # On a tie the OBJ convention (counter-clockwise) counts as correct.
+        n_flipped_faces=n_ccw if n_cw > n_ccw else n_cw,
+        coverage=float(mask.mean()),
+    )
+
+
+def meshes_to_image3d(meshes: Iterable[Sequence[np.ndarray]], shape: tuple[int, int],
+                      *, n_threads: int = 1) -> list[Image3D]:
+    """:func:`mesh_to_image3d` over many frames, on ``n_threads`` threads.
+
+    The kernel releases the GIL, so threads share one process's memory and
+    scale with cores.
+
+    Parameters
+    ----------
+    meshes : iterable of (vertices_mm, uvs, faces_v, faces_vt)
+        One tuple per frame (raw D3DFACS frames each have their own mesh).
+    shape : (rows, cols)
+    n_threads : int
+
+    Returns
+    -------
+    list of Image3D, in the order of ``meshes``.
+    """
+    if n_threads < 1:
+        raise ParameterError(f"n_threads must be >= 1, got {n_threads}")
+    if n_threads == 1:
+        return [mesh_to_image3d(*mesh, shape) for mesh in meshes]
+    with ThreadPoolExecutor(n_threads) as pool:
+        return list(pool.map(lambda mesh: mesh_to_image3d(*mesh, shape), meshes))
+
+
+def sample_image3d(xyz_mm: np.ndarray, mask: np.ndarray,
+                   points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of a 3D image at sub-pixel positions.
+
+    Only covered pixels contribute: the result is the bilinear average of
+    the covered neighbours, renormalised, so points near the mesh boundary
+    are not pulled toward the 0 fill.
+
+    Parameters
+    ----------
+    xyz_mm : (rows, cols, 3) float array
+    mask : (rows, cols) bool
+    points_px : (n, 2) float array
+        ``(x, y)`` pixel positions (pixel ``[row, col]`` centred at
+        ``(col, row)``).
+
+    Returns
+    -------
+    xyz_mm : (n, 3) float64
+        NaN where no neighbour is covered.
+    weight : (n,) float64
+        Bilinear weight of the covered neighbours, in [0, 1]; 1 means all
+        four were covered, and only then does the bound of
+        ``schemas/image3d.md`` apply.
+    """
+    from scipy.ndimage import map_coordinates
+
+    points_px = np.asarray(points_px, dtype=np.float64)
+    coords = [points_px[:, 1], points_px[:, 0]]  # (row, col) order
+    mask_f = np.asarray(mask, dtype=np.float64)
+    weight = map_coordinates(mask_f, coords, order=1, mode="constant", cval=0.0)
+    out = np.empty((len(points_px), 3))
+    for k in range(3):
+        out[:, k] = map_coordinates(np.where(mask, xyz_mm[..., k], 0.0), coords,
+                                    order=1, mode="constant", cval=0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(weight[:, None] > 1e-12, out / weight[:, None], np.nan)
+    return out, np.clip(weight, 0.0, 1.0)
+
+
+# --- Storage -----------------------------------------------------------------
+
+def image3d_error_bound_mm(precision_mm: float | None, max_abs_mm: float = 327.67) -> float:
+    """Worst-case error (mm) of a stored 3D image read back.
+
+    Rounding to the nearest int16 step loses at most half a step; float32
+    adds at most half a unit in the last place of the largest value.
+    ``None`` (lossless float32) gives 0.
+    """
+    if precision_mm is None:
+        return 0.0
+    return precision_mm / 2 + float(np.spacing(np.float32(max_abs_mm))) / 2
+
+
+def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT_PRECISION_MM,
+                        offset_mm: float = 0.0, *, source: str = "xyz_mm") -> None:
+    """Raise unless every value fits the int16 fixed-point encoding.
+
+    ``numcodecs.FixedScaleOffset`` casts with NumPy, which wraps silently
+    (400 mm would read back as -255.36 mm), so writers must call this first.
+
+    Parameters
+    ----------
+    xyz_mm : array
+    precision_mm : float or None
+        ``None`` (lossless float32) accepts any finite value.
+    offset_mm : float
+        The encoding's offset; the range is ``offset_mm +- 32767 *
+        precision_mm``.
+    source : str
+        Name used in the error message.
+
+    Raises
+    ------
+    ParameterError
+        Naming the first offending element and the allowed range.
+    """
+    xyz_mm = np.asarray(xyz_mm)
+    bad = ~np.isfinite(xyz_mm)
+    if precision_mm is not None:
+        limit = _INT16_MAX * precision_mm
+        with np.errstate(invalid="ignore"):
+            bad |= np.abs(xyz_mm - offset_mm) > limit
+    if bad.any():
+        where = tuple(int(i) for i in np.unravel_index(np.argmax(bad), xyz_mm.shape))
+        allowed = ("finite values" if precision_mm is None else
+                   f"[{offset_mm - limit:.2f}, {offset_mm + limit:.2f}] mm at "
+                   f"{precision_mm} mm steps")
+        raise ParameterError(f"{source}{list(where)} = {xyz_mm[where]!r} is outside the "
+                             f"storable range {allowed}; store with a larger "
+                             f"precision_mm or an offset_mm near the data")
+
+
+def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
+                         shape: tuple[int, ...] = (1024, 1280), *,
+                         offset_mm: float = 0.0) -> dict:
+    """Keyword arguments of ``zarr.create_array`` for a sequence of 3D images.
+
+    The array is ``(frame, v, u, xyz)`` float32 mm with one chunk per frame.
+    Inside a chunk the channels are stored as planes (``TransposeCodec``)
+    so that each plane is a smooth image. With ``precision_mm`` the values
+    are then rounded to int16 fixed point (numcodecs ``FixedScaleOffset``),
+    differenced along rows (numcodecs ``Delta``, exact in wrapping int16
+    arithmetic) and compressed with Blosc-LZ4 with byte shuffle; reads
+    return float32 mm within :func:`image3d_error_bound_mm` of what was
+    written. ``precision_mm=None`` (or 0) stores float32 losslessly as
+    planes with Blosc-LZ4 and shuffle. ``schemas/image3d.md`` has the
+    measurements behind the choice.
+
+    Parameters
+    ----------
+    precision_mm : float or None
+        Step of the fixed-point encoding; the storable range is
+        ``offset_mm +- 32767 * precision_mm`` (+-327.67 mm at 0.01 mm).
+        Values outside it would wrap silently, so check data with
+        :func:`check_image3d_range` before writing.
+    shape : (rows, cols) or (frames, rows, cols, 3)
+        Frame size, or the whole array's shape.
+    offset_mm : float
+        Centre of the storable range (one per array, all three axes).
+
+    Returns
+    -------
+    dict
+        ``chunks, filters, serializer, compressors, fill_value,
+        dimension_names``. The caller gives ``shape`` and
+        ``dtype="float32"``::
+
+            zarr.create_array(store, name="image3d", shape=(n, rows, cols, 3),
+                              dtype="float32", **image3d_array_kwargs(0.01, (rows, cols)))
+    """
+    if precision_mm is not None and precision_mm == 0:
+        precision_mm = None
+    name = DEFAULT_ENCODING if precision_mm is not None else LOSSLESS_ENCODING
+    return encoding_candidates(shape, precision_mm, offset_mm=offset_mm)[name]
+
+
+def mask_array_kwargs(shape: tuple[int, ...] = (1024, 1280)) -> dict:
+    """``zarr.create_array`` keyword arguments for ``(frame, v, u)`` bool masks."""
+    from zarr.codecs import BloscCodec
+
+    rows, cols = _frame_shape(shape)
+    return dict(chunks=(1, rows, cols), filters=None, serializer="auto",
+                compressors=[BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle",
+                                        typesize=1)],
+                fill_value=False, dimension_names=("frame", "v", "u"))
+
+
+def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
+                        precision_mm: float | None = DEFAULT_PRECISION_MM, *,
+                        offset_mm: float = 0.0, tile: int = 256) -> dict[str, dict]:
+    """Every encoding measured for ``schemas/image3d.md``, by name.
+
+    Each value is ``zarr.create_array`` keyword arguments for a float32
+    ``(frame, v, u, xyz)`` array (``shape`` and ``dtype`` not included).
+    Names: ``float32-*`` are lossless; ``int16-*`` round to
+    ``precision_mm``; ``float16-*`` keep 11 significant bits; ``planar``
+    stores each chunk's x, y, z as planes; ``delta`` differences the int16
+    values along rows; ``tiles`` use ``tile`` x ``tile`` pixel chunks;
+    ``sharded`` puts those tiles in one shard per frame. Every other
+    layout has one chunk per frame. :data:`DEFAULT_ENCODING` and
+    :data:`LOSSLESS_ENCODING` are the defaults.
+    """
+    from zarr.codecs import BloscCodec, TransposeCodec
+    from zarr.codecs.numcodecs import AsType, Delta, FixedScaleOffset
+
+    rows, cols = _frame_shape(shape)
+    frame = (1, rows, cols, 3)
+    tiles = (1, min(tile, rows), min(tile, cols), 3)
+    base = dict(fill_value=0.0, serializer="auto",
+                dimension_names=("frame", "v", "u", "xyz"))
+
+    # typesize is the width of the words reaching Blosc (after the filters),
+    # so that shuffle groups the right bytes.
+    def blosc(cname, typesize):
+        level = 3 if cname == "zstd" else 5
+        return [BloscCodec(cname=cname, clevel=level, shuffle="shuffle", typesize=typesize)]
+
+    def planar():
+        return TransposeCodec(order=(0, 3, 1, 2))
+
+    out = {
+        "float32-lz4": dict(base, chunks=frame, filters=None, compressors=blosc("lz4", 4)),
+        "float32-zstd": dict(base, chunks=frame, filters=None, compressors=blosc("zstd", 4)),
+        "float32-planar-lz4": dict(base, chunks=frame, filters=[planar()],
+                                   compressors=blosc("lz4", 4)),
+        "float32-planar-zstd": dict(base, chunks=frame, filters=[planar()],
+                                    compressors=blosc("zstd", 4)),
+        "float32-planar-lz4-tiles": dict(base, chunks=tiles, filters=[planar()],
+                                         compressors=blosc("lz4", 4)),
+        "float32-planar-lz4-sharded": dict(base, chunks=tiles, shards=frame,
+                                           filters=[planar()], compressors=blosc("lz4", 4)),
+        "float16-planar-lz4": dict(base, chunks=frame,
+                                   filters=[planar(), AsType(encode_dtype="<f2",
+                                                             decode_dtype="<f4")],
+                                   compressors=blosc("lz4", 2)),
+    }
+    if precision_mm is not None:
+        if not precision_mm > 0:
+            raise ParameterError(f"precision_mm must be > 0 or None, got {precision_mm!r}")
+
+        def fixed():
+            return FixedScaleOffset(offset=float(offset_mm), scale=1.0 / precision_mm,
+                                    dtype="<f4", astype="<i2")
+
+        def delta():
+            return Delta(dtype="<i2")
+
+        out.update({
+            "int16-lz4": dict(base, chunks=frame, filters=[fixed()],
+                              compressors=blosc("lz4", 2)),
+            "int16-planar-lz4": dict(base, chunks=frame, filters=[planar(), fixed()],
+                                     compressors=blosc("lz4", 2)),
+            "int16-planar-delta-lz4": dict(base, chunks=frame,
+                                           filters=[planar(), fixed(), delta()],
+                                           compressors=blosc("lz4", 2)),
+            "int16-planar-delta-zstd": dict(base, chunks=frame,
+                                            filters=[planar(), fixed(), delta()],
+                                            compressors=blosc("zstd", 2)),
+            "int16-planar-delta-lz4-tiles": dict(base, chunks=tiles,
+                                                 filters=[planar(), fixed(), delta()],
+                                                 compressors=blosc("lz4", 2)),
+            "int16-planar-delta-lz4-sharded": dict(base, chunks=tiles, shards=frame,
+                                                   filters=[planar(), fixed(), delta()],
+                                                   compressors=blosc("lz4", 2)),
+        })
+    return out
+
+
+def _frame_shape(shape) -> tuple[int, int]:
+    """``(rows, cols)`` from a frame shape or a ``(frames, rows, cols, 3)`` shape."""
+    shape = tuple(int(n) for n in shape)
+    if len(shape) == 4 and shape[3] == 3:
+        shape = shape[1:3]
+    if len(shape) != 2 or shape[0] < 1 or shape[1] < 1:
+        raise ParameterError(f"shape must be (rows, cols) or (frames, rows, cols, 3), "
+                             f"got {shape!r}")
+    return shape
