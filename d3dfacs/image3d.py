@@ -325,7 +325,7 @@ def mask_array_kwargs(shape: tuple[int, ...] = (1024, 1280)) -> dict:
 
 def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
                         precision_mm: float | None = DEFAULT_PRECISION_MM, *,
-                        offset_mm: float = 0.0, tile: int = 256) -> dict[str, dict]:
+                        offset_mm: float = 0.0, n_tiles: int = 4) -> dict[str, dict]:
     """Every encoding measured for ``schemas/image3d.md``, by name.
 
     Each value is ``zarr.create_array`` keyword arguments for a float32
@@ -333,7 +333,8 @@ def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
     Names: ``float32-*`` are lossless; ``int16-*`` round to
     ``precision_mm``; ``float16-*`` keep 11 significant bits; ``planar``
     stores each chunk's x, y, z as planes; ``delta`` differences the int16
-    values along rows; ``tiles`` use ``tile`` x ``tile`` pixel chunks;
+    values along rows; ``tiles`` cut each frame into ``n_tiles`` x ``n_tiles`` chunks
+    (where the frame divides evenly);
     ``sharded`` puts those tiles in one shard per frame. Every other
     layout has one chunk per frame. :data:`DEFAULT_ENCODING` and
     :data:`LOSSLESS_ENCODING` are the defaults.
@@ -343,7 +344,9 @@ def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
 
     rows, cols = _frame_shape(shape)
     frame = (1, rows, cols, 3)
-    tiles = (1, min(tile, rows), min(tile, cols), 3)
+    # Shards must be whole multiples of their chunks.
+    tiles = (1, rows // n_tiles if rows % n_tiles == 0 else rows,
+             cols // n_tiles if cols % n_tiles == 0 else cols, 3)
     base = dict(fill_value=0.0, serializer="auto",
                 dimension_names=("frame", "v", "u", "xyz"))
 
