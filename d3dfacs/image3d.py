@@ -81,8 +81,11 @@ def uv_face_orientation(uvs: np.ndarray, faces_vt: np.ndarray,
         seen from outside), -1 for clockwise, 0 for degenerate (twice the
         area at most ``DEGENERATE_AREA_PX2`` px^2, or a non-finite corner).
     """
-    points_px = uv_to_px(uvs, shape)
-    p = points_px[np.asarray(faces_vt, dtype=np.int64)]
+    return _winding(uv_to_px(uvs, shape), faces_vt)
+
+
+def _winding(points_px: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    p = points_px[np.asarray(faces, dtype=np.int64)]
     area2_px = ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
                 - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0]))
     ok = (np.abs(area2_px) > DEGENERATE_AREA_PX2) & np.isfinite(area2_px)
@@ -133,9 +136,10 @@ def mesh_to_image3d(vertices_mm: np.ndarray, uvs: np.ndarray, faces_v: np.ndarra
     if faces_vt.shape != faces_v.shape:
         raise ParameterError(f"faces_vt has shape {faces_vt.shape} but faces_v has shape "
                              f"{faces_v.shape}; they must list the same triangles")
-    face_index, xyz_mm = rasterise_interpolate(uv_to_px(uvs, shape), faces_vt, faces_v,
-                                               vertices_mm, shape)
-    winding = uv_face_orientation(uvs, faces_vt, shape)
+    points_px = uv_to_px(uvs, shape)
+    face_index, xyz_mm = rasterise_interpolate(points_px, faces_vt, faces_v, vertices_mm,
+                                               shape)
+    winding = _winding(points_px, faces_vt)
     n_ccw, n_cw = int((winding > 0).sum()), int((winding < 0).sum())
     mask = face_index >= 0
     return Image3D(
@@ -220,13 +224,21 @@ def sample_image3d(xyz_mm: np.ndarray, mask: np.ndarray,
 def image3d_error_bound_mm(precision_mm: float | None, max_abs_mm: float = 327.67) -> float:
     """Worst-case error (mm) of a stored 3D image read back.
 
-    Rounding to the nearest int16 step loses at most half a step; float32
-    adds at most half a unit in the last place of the largest value.
-    ``None`` (lossless float32) gives 0.
+    Rounding to the nearest int16 step loses at most half a step; the
+    float32 arithmetic of encoding and decoding adds at most two units in
+    the last place of the largest value (6e-5 mm at 327 mm). ``None`` or 0
+    (lossless float32) gives 0.
+
+    Parameters
+    ----------
+    precision_mm : float or None
+    max_abs_mm : float
+        Largest ``|value|`` stored (default: the whole int16 range at
+        0.01 mm).
     """
-    if precision_mm is None:
+    if not precision_mm:
         return 0.0
-    return precision_mm / 2 + float(np.spacing(np.float32(max_abs_mm))) / 2
+    return precision_mm / 2 + 2 * float(np.spacing(np.float32(max_abs_mm)))
 
 
 def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT_PRECISION_MM,
