@@ -2,3 +2,11 @@
 from __future__ import annotations
 
 __version__ = "0.1.0"
+
+import warnings as _warnings
+
+# The bounded-error 3D-image encoding uses numcodecs filters through zarr's
+# numcodecs bridge; zarr warns on every array created with one. The encoding
+# is documented in schemas/image3d.md, so the warning says nothing new.
+_warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3",
+                         module="zarr")

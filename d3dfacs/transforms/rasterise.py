@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import image3d_array_kwargs, mesh_to_image3d
+from ..image3d import (check_image3d_range, image3d_array_kwargs, mask_array_kwargs,
+                       mesh_to_image3d)
 from .base import RAW_STEP, OutputSpec, Param, Transform
 
 
@@ -28,7 +29,11 @@ def _frame_mesh(inputs, index: int):
 
 
 def _image3d_kwargs(shape, params):
-    return image3d_array_kwargs(precision_mm=params["precision_mm"], shape=shape)
+    return image3d_array_kwargs(precision_mm=params["precision_mm"] or None, shape=shape)
+
+
+def _mask_kwargs(shape, params):
+    return mask_array_kwargs(shape[1:3])
 
 
 class Rasterise(Transform):
@@ -42,6 +47,8 @@ class Rasterise(Transform):
         coverage = np.zeros(n_frames, np.float32)
         for index in range(n_frames):
             result = mesh_to_image3d(*_frame_mesh(inputs, index), (rows, cols))
+            check_image3d_range(result.xyz_mm, params["precision_mm"] or None,
+                                source=f"{inputs.sequence['sequence_id']} frame {index} xyz_mm")
             image3d[index] = result.xyz_mm
             mask[index] = result.mask
             degenerate[index] = result.n_degenerate_faces
@@ -64,7 +71,7 @@ TRANSFORM = Rasterise(
     reads=(RAW_STEP,),
     writes=(
         OutputSpec("image3d", "float32", ("frame", "v", "u", "xyz"), "mm", _image3d_kwargs),
-        OutputSpec("mask", "bool", ("frame", "v", "u")),
+        OutputSpec("mask", "bool", ("frame", "v", "u"), array_kwargs=_mask_kwargs),
         OutputSpec("degenerate_faces", "int32", ("frame",), "faces"),
         OutputSpec("flipped_faces", "int32", ("frame",), "faces"),
         OutputSpec("coverage", "float32", ("frame",), "fraction of pixels"),

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import time
 import traceback
+import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
@@ -115,32 +116,47 @@ class SequenceInputs:
 
 
 class OutputSink:
-    """Creates a task's output arrays under its fingerprinted prefix."""
+    """Creates a task's output arrays under its fingerprinted prefix.
+
+    The prefix group is begun (erasing any unfinished earlier attempt there)
+    on the first array and marked complete by :meth:`finish`.
+    """
 
     def __init__(self, store, transform: Transform, spec: TaskSpec):
         self._store = store
         self._transform = transform
         self._spec = spec
+        self._group = None
         self.created: list[str] = []
 
+    def _begin(self):
+        if self._group is None:
+            self._group = self._store.begin_prefix(self._spec.output_prefix, {
+                "step": self._transform.name, "sequence_id": self._spec.sequence_id,
+                "fingerprint": self._spec.fingerprint, "params": self._spec.params,
+                "code_version": __version__})
+        return self._group
+
     def create(self, name: str, shape: tuple[int, ...], **overrides):
+        """An empty output array ``name`` of ``shape``, with the declared dtype,
+        dimension names and chunking, to be filled by the caller."""
         out = self._transform.output(name)
-        kwargs = dict(chunks=(1,) + tuple(shape[1:]) if len(shape) > 1 else shape)
+        kwargs = dict(chunks=(1,) + tuple(shape[1:]) if len(shape) > 1 else tuple(shape))
         if out.array_kwargs is not None:
             kwargs.update(out.array_kwargs(tuple(shape), self._spec.params))
         kwargs.update(overrides)
         kwargs.setdefault("dimension_names", out.dimension_names)
         kwargs.setdefault("fill_value", 0)
-        array = self._store.zarr_root.create_array(
-            f"{self._spec.output_prefix}/{name}", shape=tuple(shape), dtype=out.dtype,
-            overwrite=True, **kwargs)
-        array.attrs.update({
-            "step": self._transform.name, "sequence_id": self._spec.sequence_id,
-            "fingerprint": self._spec.fingerprint, "units": out.units,
-            "code_version": __version__,
-        })
+        array = self._begin().create_array(name, shape=tuple(int(s) for s in shape),
+                                           dtype=out.dtype, overwrite=True, **kwargs)
+        array.attrs.update({"step": self._transform.name, "units": out.units,
+                            "sequence_id": self._spec.sequence_id,
+                            "fingerprint": self._spec.fingerprint})
         self.created.append(name)
         return array
+
+    def finish(self) -> None:
+        self._store.finish_prefix(self._begin())
 
 
 def execute_task(spec: TaskSpec) -> TaskResult:
@@ -157,6 +173,7 @@ def execute_task(spec: TaskSpec) -> TaskResult:
         missing = [o.name for o in transform.writes if o.name not in sink.created]
         if missing:
             raise D3dfacsError(f"{spec.transform} did not write {missing}")
+        sink.finish()
         status, error = "done", ""
     except D3dfacsError as exc:
         status, error, summary = "failed", str(exc), {}
@@ -235,9 +252,20 @@ def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
             transform=transform.name, params=dict(params), sequence_id=sequence_id,
             sequence=_plain(sequence), frames=frame_lists.get(sequence_id, []),
             input_prefixes=prefixes, input_fingerprints=fps,
-            output_prefix=store.new_array_prefix(sequence_id, transform.name, fp[:16]),
+            output_prefix=_output_prefix(store, sequence_id, transform.name, fp, derived),
             fingerprint=fp))
     return tasks, report
+
+
+def _output_prefix(store, sequence_id: str, step: str, fp: str, derived) -> str:
+    """Outputs go under a prefix named by their fingerprint, so a resumed run
+    rewrites the same place; a forced recompute of a visible prefix gets a
+    fresh one (visible arrays are never written over)."""
+    prefix = store.new_array_prefix(sequence_id, step, fp[:16])
+    key = (sequence_id, step)
+    if key in derived.index and derived.loc[key, "array_path"] == prefix:
+        prefix = store.new_array_prefix(sequence_id, step, f"{fp[:16]}-{uuid.uuid4().hex[:8]}")
+    return prefix
 
 
 def _plain(row: Mapping[str, Any]) -> dict:
