@@ -143,8 +143,15 @@ class LinearModel:
         (k,) or (m, k) float64
         """
         flat, single = self._flat(x, "x")
-        b = (flat - self.mean) @ self.components.T.astype(np.float64, copy=False)
+        b = self.project_rows(flat)
         return b[0] if single else b
+
+    def project_rows(self, rows: np.ndarray) -> np.ndarray:
+        """Eq. 4 for an ``(m, d)`` array: ``(m, k)`` float64, never squeezed."""
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] != self.dimension:
+            raise ParameterError(f"rows must be (m, {self.dimension}), got {rows.shape}")
+        return (rows - self.mean) @ self.components.T.astype(np.float64, copy=False)
 
     def reconstruct(self, b: np.ndarray) -> np.ndarray:
         """Eq. 3: ``x = mean + Pᵀ b``.
@@ -160,8 +167,10 @@ class LinearModel:
         """
         b = np.asarray(b, dtype=np.float64)
         single = b.ndim == 1
+        if b.ndim not in (1, 2) or b.shape[-1] > self.n_components:
+            raise ParameterError(f"b must be (m, k<= {self.n_components}), got {b.shape}")
         b = np.atleast_2d(b)
-        if b.ndim != 2 or b.shape[1] > self.n_components:
+        if b.shape[1] > self.n_components:
             raise ParameterError(f"b must be (m, k<= {self.n_components}), got {b.shape}")
         x = self.mean + b @ self.components[:b.shape[1]].astype(np.float64, copy=False)
         return x[0] if single else x
@@ -420,7 +429,7 @@ class MorphableModel:
         (k,) or (frames, k) float64
         """
         mesh, single = self._mesh_batch(mesh)
-        b = self.shape.project(mesh.reshape(-1, 3 * self.n_vertices))
+        b = self.shape.project_rows(mesh.reshape(-1, 3 * self.n_vertices))
         return b[0] if single else b
 
     def reconstruct(self, b_X: np.ndarray) -> np.ndarray:
@@ -457,7 +466,7 @@ class MorphableModel:
         texture = self._need_texture()
         colours = np.asarray(colours)
         single = colours.shape == self.texture_shape
-        b = texture.project(colours.reshape(-1, texture.dimension))
+        b = texture.project_rows(colours.reshape(-1, texture.dimension))
         return b[0] if single else b
 
     def reconstruct_texture(self, b_I: np.ndarray) -> np.ndarray:
@@ -538,12 +547,15 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _fingerprint(params: Mapping, trained_on: pd.DataFrame, result: PCAResult) -> str:
+def _fingerprint(params: Mapping, trained_on: pd.DataFrame, *results: PCAResult) -> str:
     digest = hashlib.sha256()
     digest.update(json.dumps(_jsonable(params), sort_keys=True).encode())
     digest.update(pd.util.hash_pandas_object(trained_on, index=False).to_numpy().tobytes())
-    # The mean is a deterministic function of every training sample.
-    digest.update(np.ascontiguousarray(result.mean).tobytes())
+    # The means and total variances are deterministic functions of every
+    # training sample, so they stand in for hashing the data itself.
+    for result in results:
+        digest.update(np.ascontiguousarray(result.mean).tobytes())
+        digest.update(np.float64(result.total_variance).tobytes())
     return digest.hexdigest()
 
 
@@ -596,6 +608,7 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
         raise ParameterError(f"trained_on has {len(trained)} rows but the shape blocks hold "
                              f"{shape_pca.n_samples} frames")
     texture = None
+    texture_pca = None
     if texture_blocks is not None:
         texture_pca = streaming_pca(texture_blocks, n_components=n_texture_components, **common)
         if texture_pca.n_samples != shape_pca.n_samples:
@@ -605,7 +618,8 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
     params = dict(common, n_components=n_components,
                   n_texture_components=n_texture_components,
                   pca_method=shape_pca.method, n_samples=shape_pca.n_samples)
-    record = {"fingerprint": _fingerprint(params, trained, shape_pca), "params": params,
+    record = {"fingerprint": _fingerprint(params, trained, shape_pca,
+                                            *([texture_pca] if texture_pca else [])), "params": params,
               "code_version": __version__}
     record.update(_jsonable(dict(provenance or {})))
     return MorphableModel(name=name, shape=LinearModel.from_pca(shape_pca), texture=texture,

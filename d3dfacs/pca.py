@@ -18,7 +18,8 @@ except ``"gram"``, which also holds the ``n x n`` Gram matrix.
     accumulated in float64.
 ``"gram"``
     Exact: the ``n x n`` Gram matrix ``Xc Xcᵀ`` accumulated block pair by
-    block pair, its eigendecomposition, then one pass for the components.
+    block pair in float64, its eigendecomposition, then one pass for the
+    components.
     Reads blocks ``O(n_blocks²)`` times, so only for small ``n``.
 ``"incremental"``
     :class:`sklearn.decomposition.IncrementalPCA` fed by ``partial_fit``
@@ -137,7 +138,10 @@ def _rows(block: np.ndarray, dtype) -> np.ndarray:
 
 def _finish(mean, components, eigenvalues, total_variance, n, method, n_components,
             variance_kept, dtype) -> PCAResult:
-    keep = eigenvalues > max(eigenvalues.max(initial=0.0), 0.0) * 1e-12
+    # Directions with less variance than rounding the data to ``dtype`` adds
+    # (a relative variance of ~eps²) are not components of the data.
+    floor = max(eigenvalues.max(initial=0.0), 0.0) * 100 * np.finfo(dtype).eps ** 2
+    keep = eigenvalues > floor
     components, eigenvalues = components[keep], eigenvalues[keep]
     ratio = eigenvalues / total_variance if total_variance > 0 else np.zeros_like(eigenvalues)
     k = len(eigenvalues)
@@ -231,30 +235,28 @@ def _gram(blocks, dtype):
         warnings.warn(f"method='gram' with {n} samples needs a {n}x{n} matrix and "
                       "reads the data n_blocks² times; 'randomized' is faster",
                       RuntimeWarning, stacklevel=3)
-    mean_t = mean.astype(dtype)
     gram = np.zeros((n, n))
     offsets = [0]
     for i, block_i in enumerate(blocks()):
-        xi = _rows(block_i, dtype) - mean_t
+        xi = _rows(block_i, np.float64) - mean
         a = offsets[-1]
         offsets.append(a + xi.shape[0])
         b = offsets[-1]
         start = a
         for block_j in itertools.islice(blocks(), i, None):
-            xj = _rows(block_j, dtype) - mean_t
-            g = (xi @ xj.T).astype(np.float64)
+            xj = _rows(block_j, np.float64) - mean
+            g = xi @ xj.T
             gram[a:b, start:start + xj.shape[0]] = g
             gram[start:start + xj.shape[0], a:b] = g.T
             start += xj.shape[0]
     lam, u = np.linalg.eigh(gram)
     order = np.argsort(lam)[::-1]
     lam, u = np.clip(lam[order], 0, None), u[:, order]
-    rank = int(np.sum(lam > lam[0] * 1e-10)) if lam[0] > 0 else 0
+    rank = int(np.sum(lam > lam[0] * 100 * np.finfo(dtype).eps ** 2)) if lam[0] > 0 else 0
     lam, u = lam[:rank], u[:, :rank]
     components = np.zeros((rank, mean.shape[0]))
     for block, (a, b) in zip(blocks(), itertools.pairwise(offsets)):
-        x = _rows(block, dtype) - mean_t
-        components += (u[a:b].T.astype(dtype) @ x).astype(np.float64)
+        components += u[a:b].T @ (_rows(block, np.float64) - mean)
     components /= np.sqrt(lam)[:, None]
     return mean, components, lam / (n - 1), total_ss / (n - 1), n
 
