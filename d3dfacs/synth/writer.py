@@ -1,0 +1,388 @@
+"""Write a whole synthetic corpus in the D3DFACS layout (see ``schemas/raw_corpus.md``)."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import zlib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from ..errors import ParameterError
+from ..facs import parse_facs
+from ..io.landmarks import write_pts
+from .actions import INTENSITY_WEIGHT, check_codes
+from .face import LANDMARK_NAMES, make_subject
+from .frame import render_frame, write_frame_files
+from .presets import DEMOGRAPHICS, EXPERTS, Preset, get_preset
+from .sequence import SequencePlan, plan_sequence
+from .texture import albedo_resolution_mm, make_albedo
+
+#: Version of the raw-corpus layout written here (``schemas/raw_corpus.md``).
+RAW_CORPUS_VERSION = 1
+#: Annotator noise of the manual landmarks at 1280 columns (px).
+ANNOTATOR_NOISE_PX = 1.0
+# Codes that FACS codes without intensity (action descriptors, eye turns).
+_NO_INTENSITY = {19, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 43, 61, 62, 63, 64}
+# Codes that are sometimes coded one-sided.
+_LATERAL = {1, 2, 4, 6, 7, 10, 12, 14, 15, 20}
+_TOKEN_NUMBER = re.compile(r"^[LRUTBA]?(\d{1,3})[A-E]?$")
+
+
+@dataclass
+class CorpusManifest:
+    """What :func:`generate_corpus` wrote.
+
+    Attributes
+    ----------
+    root : Path
+    preset : str
+    seed : int
+    format : str
+        ``"obj"`` or ``"flame-ply"``.
+    resolution : (rows, cols)
+    sequences : pandas.DataFrame
+        One row per sequence: ``subject, sequence, codes, first_frame,
+        last_frame, n_frames, peak_frame, mean_vertices``.
+    """
+
+    root: Path
+    preset: str
+    seed: int
+    format: str
+    resolution: tuple[int, int]
+    sequences: pd.DataFrame = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.sequences["n_frames"].sum())
+
+    @property
+    def subjects(self) -> list[str]:
+        return sorted(self.sequences["subject"].unique())
+
+    def disk_mb(self) -> float:
+        """Size of everything under ``root`` in MB."""
+        total = sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+        return total / 1e6
+
+    def summary(self) -> pd.DataFrame:
+        """One-row table: subjects, sequences, frames, vertices/frame, MB on disk."""
+        return pd.DataFrame([{
+            "subjects": len(self.subjects), "sequences": len(self),
+            "frames": self.n_frames,
+            "vertices/frame": int(round(float(np.average(
+                self.sequences["mean_vertices"], weights=self.sequences["n_frames"])))),
+            "UV map": f"{self.resolution[0]}x{self.resolution[1]}" if self.format == "obj" else "-",
+            "MB on disk": round(self.disk_mb(), 1)}])
+
+
+def stable_key(text: str) -> int:
+    """A process-independent 32-bit key of a string (for seeding)."""
+    return zlib.crc32(text.encode("utf-8"))
+
+
+def sequence_seed(seed: int, subject: str, folder: str, *extra: int) -> np.random.SeedSequence:
+    """The seed of one sequence's (or one of its frames') random stream."""
+    return np.random.SeedSequence([int(seed), stable_key(subject), stable_key(folder), *extra])
+
+
+def folder_numbers(folder: str) -> list[int]:
+    """Code numbers of a folder name or FACS string, in written order."""
+    numbers = []
+    for token in folder.split("+"):
+        match = _TOKEN_NUMBER.match(token.strip())
+        if match is None:
+            raise ParameterError(f"synth: bad sequence name {folder!r}: token {token!r} "
+                                 "is not a FACS code")
+        numbers.append(int(match.group(1)))
+    return numbers
+
+
+def draw_codes(folder: str, rng: np.random.Generator, *, lateral_rate: float = 0.08) -> str:
+    """Peak-frame FACS string for a folder: intensities (and rarely laterality).
+
+    Parameters
+    ----------
+    folder : str
+        Bare code numbers joined by ``+``.
+    rng : numpy Generator
+    lateral_rate : float
+        Probability that a lateralisable AU is coded ``L`` or ``R``.
+
+    Returns
+    -------
+    str
+        Canonical FACS string, e.g. ``"1C+2C+L12B"``.
+    """
+    tokens = []
+    for code in sorted(set(folder_numbers(folder))):
+        intensity = "" if code in _NO_INTENSITY else "BCDE"[
+            int(rng.choice(4, p=[0.15, 0.35, 0.32, 0.18]))]
+        side = ""
+        if code in _LATERAL and rng.random() < lateral_rate:
+            side = "L" if rng.random() < 0.5 else "R"
+        tokens.append(f"{side}{code}{intensity}")
+    return parse_facs("+".join(tokens)).canonical
+
+
+def _resolve_plan(preset: Preset, seed: int, subjects, sequences) -> list[tuple[str, str, str | None]]:
+    if preset.sequences is None:
+        from .design import paper_design
+        table = paper_design(seed)
+        plan = list(zip(table["subject"], table["sequence"], table["codes"]))
+    else:
+        plan = list(preset.sequences)
+    order = list(dict.fromkeys(s for s, _, _ in plan))
+    if subjects is not None:
+        if isinstance(subjects, (int, np.integer)):
+            if subjects < 1:
+                raise ParameterError("synth: subjects must be at least 1")
+            chosen = order[:int(subjects)] if subjects <= len(order) else (
+                order + [f"Subject{i:02d}" for i in range(len(order) + 1, int(subjects) + 1)])
+        else:
+            chosen = [str(s).strip() for s in subjects if str(s).strip()]
+            if not chosen:
+                raise ParameterError("synth: empty subject list")
+        by_subject = {s: [(f, c) for t, f, c in plan if t == s] for s in order}
+        plan = []
+        for i, name in enumerate(chosen):
+            template = by_subject.get(name, by_subject[order[i % len(order)]])
+            plan += [(name, f, c) for f, c in template]
+    if sequences is not None:
+        if isinstance(sequences, (int, np.integer)):
+            if sequences < 1:
+                raise ParameterError("synth: sequences must be at least 1")
+            kept, count = [], {}
+            for s, f, c in plan:
+                count[s] = count.get(s, 0) + 1
+                if count[s] <= sequences:
+                    kept.append((s, f, c))
+            plan = kept
+        else:
+            names = list(dict.fromkeys(s for s, _, _ in plan))
+            specs = []
+            for text in sequences:
+                text = str(text).strip()
+                numbers = folder_numbers(text)
+                folder = "+".join(str(n) for n in numbers)
+                decorated = any(not tok.strip().isdigit() for tok in text.split("+"))
+                specs.append((folder, parse_facs(text).canonical if decorated else None))
+            plan = [(s, f, c) for s in names for f, c in specs]
+    seen = set()
+    for s, f, _ in plan:
+        if (s, f) in seen:
+            raise ParameterError(f"synth: sequence {f!r} appears twice for subject {s!r}")
+        seen.add((s, f))
+    return plan
+
+
+def subject_table(subjects: Iterable[str]) -> pd.DataFrame:
+    """``subject, facs_expert, sex, age`` for the given subjects."""
+    with resources.files("d3dfacs.catalog").joinpath("d3dfacs_subjects.csv").open() as f:
+        catalog = pd.read_csv(f)
+    experts = set(catalog.loc[catalog["facs_expert"].astype(str).str.lower() == "true",
+                              "subject"]) or set(EXPERTS)
+    rows = []
+    for name in subjects:
+        sex, age = DEMOGRAPHICS.get(name, ("F" if stable_key(name) % 2 else "M",
+                                           23 + stable_key(name) % 19))
+        rows.append({"subject": name, "facs_expert": "true" if name in experts else "false",
+                     "sex": sex, "age": age})
+    return pd.DataFrame(rows, columns=["subject", "facs_expert", "sex", "age"])
+
+
+def plan_for(seed: int, subject: str, folder: str, codes: str | None, preset: Preset,
+             n_frames: int | None) -> tuple[str, SequencePlan, dict[int, str]]:
+    """The peak codes, time course and laterality of one sequence."""
+    rng = np.random.default_rng(sequence_seed(seed, subject, folder))
+    peak_codes = draw_codes(folder, rng) if codes is None else parse_facs(codes).canonical
+    combo = parse_facs(peak_codes)
+    if sorted(set(folder_numbers(folder))) != list(combo.numbers):
+        raise ParameterError(f"synth: codes {peak_codes!r} do not match folder {folder!r}")
+    check_codes(combo.numbers)
+    if n_frames is None:
+        jitter = preset.frame_jitter
+        n = preset.n_frames + (int(rng.integers(-jitter, jitter + 1)) if jitter else 0)
+    else:
+        n = int(n_frames)
+    if n < 3:
+        raise ParameterError(f"synth: a sequence needs at least 3 frames, not {n}")
+    codes_t = tuple(c.code for c in combo)
+    apex = [INTENSITY_WEIGHT[c.intensity] for c in combo]
+    plan = plan_sequence(rng, codes_t, apex, n)
+    laterality = {c.code: c.laterality for c in combo if c.laterality}
+    return peak_codes, plan, laterality
+
+
+def _check_overrides(n_frames, n_vertices, resolution):
+    if n_vertices is not None and int(n_vertices) < 200:
+        raise ParameterError(f"synth: n_vertices must be at least 200, not {n_vertices}")
+    if resolution is not None:
+        if len(resolution) != 2 or min(int(resolution[0]), int(resolution[1])) < 16:
+            raise ParameterError(f"synth: resolution must be (rows, cols) >= 16, not {resolution}")
+    if n_frames is not None and int(n_frames) > 999:
+        raise ParameterError("synth: at most 999 frames per sequence (3-digit frame numbers)")
+
+
+def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny", seed: int = 0, *,
+                    subjects: "int | Sequence[str] | None" = None,
+                    sequences: "int | Sequence[str] | None" = None,
+                    n_frames: int | None = None, n_vertices: int | None = None,
+                    resolution: tuple[int, int] | None = None, progress: bool = True,
+                    with_groundtruth: bool = True, format: str = "obj") -> CorpusManifest:
+    """Write a synthetic D3DFACS-format corpus.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Created if missing. Existing files of the same names are overwritten.
+    preset : str or Preset
+        ``"tiny"``, ``"small"``, ``"table2"`` or ``"paper"`` (see
+        :data:`d3dfacs.synth.PRESETS`).
+    seed : int
+        Same preset + seed + overrides give byte-identical files.
+    subjects : int or list of str, optional
+        The first N subjects of the preset, or these names (a name the
+        preset lacks performs the sequences of the preset subject in its
+        position).
+    sequences : int or list of str, optional
+        At most N sequences per subject, or these combos (FACS strings, the
+        folder name keeps their order) for every subject.
+    n_frames : int, optional
+        Frames per sequence.
+    n_vertices : int, optional
+        Approximate vertices per mesh.
+    resolution : (rows, cols), optional
+        UV map size.
+    progress : bool
+        Show a tqdm progress bar.
+    with_groundtruth : bool
+        Also write ``groundtruth/`` (canonical coordinates, landmarks, pose,
+        activations).
+    format : {"obj", "flame-ply"}
+        Raw 3dMD-style OBJ+BMP, or the FLAME-registered PLY release layout.
+
+    Returns
+    -------
+    CorpusManifest
+    """
+    if format not in ("obj", "flame-ply"):
+        raise ParameterError(f"synth: format must be 'obj' or 'flame-ply', not {format!r}")
+    _check_overrides(n_frames, n_vertices, resolution)
+    spec = get_preset(preset)
+    seed = int(seed)
+    plan = _resolve_plan(spec, seed, subjects, sequences)
+    res = tuple(int(v) for v in (resolution or spec.resolution))
+    n_vert = int(n_vertices or spec.n_vertices)
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    jobs = [(s, f) + plan_for(seed, s, f, c, spec, n_frames) for s, f, c in plan]
+    total = sum(len(p.frames) for _, _, _, p, _ in jobs)
+    from tqdm.auto import tqdm
+    bar = tqdm(total=total, desc=f"synth {spec.name}", unit="frame", disable=not progress)
+    rows = []
+    shapes = {}
+    try:
+        for subject, folder, peak_codes, plan_s, laterality in jobs:
+            shape = shapes.setdefault(subject, make_subject(subject, seed))
+            if format == "obj":
+                mean_v = _write_obj_sequence(root, shape, seed, subject, folder, plan_s, laterality,
+                                             n_vert, res, with_groundtruth, bar)
+            else:
+                from .flame import write_flame_sequence
+                mean_v = write_flame_sequence(root, shape, seed, subject, folder, plan_s,
+                                              laterality, with_groundtruth, bar)
+            rows.append({"subject": subject, "sequence": folder, "codes": peak_codes,
+                         "first_frame": int(plan_s.frames[0]), "last_frame": int(plan_s.frames[-1]),
+                         "n_frames": len(plan_s.frames), "peak_frame": plan_s.peak_frame,
+                         "mean_vertices": mean_v})
+    finally:
+        bar.close()
+    table = pd.DataFrame(rows)
+    coding = table[["subject", "sequence", "peak_frame", "codes"]].sort_values(
+        ["subject", "sequence"], kind="stable")
+    coding.to_csv(root / "facs_coding.csv", index=False, lineterminator="\n")
+    subject_table(list(dict.fromkeys(table["subject"]))).sort_values("subject").to_csv(
+        root / "subjects.csv", index=False, lineterminator="\n")
+    if with_groundtruth:
+        _write_groundtruth_manifest(root, spec, seed, res, n_vert, format,
+                                    dict(subjects=subjects if subjects is None or isinstance(
+                                        subjects, (int, np.integer)) else list(subjects),
+                                        sequences=sequences if sequences is None or isinstance(
+                                            sequences, (int, np.integer)) else list(sequences),
+                                        n_frames=n_frames, n_vertices=n_vertices,
+                                        resolution=None if resolution is None else list(res)))
+    return CorpusManifest(root, spec.name, seed, format, res, table)
+
+
+def frame_stem(folder: str, frame_number: int) -> str:
+    """``<combo>_<NNN>``: the file stem of one frame."""
+    return f"{folder}_{int(frame_number):03d}"
+
+
+def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: SequencePlan, laterality,
+                        n_vertices, resolution, with_groundtruth, bar) -> float:
+    seq_dir = root / subject / folder
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    gt_dir = root / "groundtruth" / subject / folder
+    ann_dir = root / "annotations" / subject / folder
+    if with_groundtruth:
+        gt_dir.mkdir(parents=True, exist_ok=True)
+    ann_dir.mkdir(parents=True, exist_ok=True)
+    albedo = make_albedo(shape, albedo_resolution_mm(resolution), seed)
+    n = len(plan.frames)
+    annotated = {0, n // 2, n - 1}
+    n_vertices_written = []
+    for i, number in enumerate(plan.frames):
+        rng = np.random.default_rng(sequence_seed(seed, subject, folder, 1000 + i))
+        weights = plan.weights_at(i)
+        frame = render_frame(shape, weights, laterality=laterality, head_pose=plan.head_pose[i],
+                             n_vertices=n_vertices, resolution=resolution,
+                             light_dir=plan.light_dir[i], gain=float(plan.light_gain[i]),
+                             rng=rng, albedo=albedo)
+        stem = frame_stem(folder, number)
+        write_frame_files(frame, seq_dir / f"{stem}.obj", seq_dir / f"{stem}.bmp",
+                          gt_dir / f"{stem}.npz" if with_groundtruth else None,
+                          frame_number=int(number),
+                          header=f"d3dfacs synthetic scan\nsubject {subject} sequence {folder} "
+                                 f"frame {int(number):03d}")
+        n_vertices_written.append(len(frame.scan.vertices_mm))
+        if i in annotated:
+            noise_rng = np.random.default_rng(sequence_seed(seed, subject, folder, 5000 + i))
+            sigma = ANNOTATOR_NOISE_PX * resolution[1] / 1280.0
+            write_pts(ann_dir / f"{stem}.pts",
+                      frame.landmarks_px + noise_rng.normal(0.0, sigma, frame.landmarks_px.shape))
+        bar.update(1)
+    return float(np.mean(n_vertices_written))
+
+
+def _write_groundtruth_manifest(root: Path, spec: Preset, seed, resolution, n_vertices, format,
+                                overrides) -> None:
+    from .actions import INTERACTIONS, SUPPORTED_CODES
+    gt = root / "groundtruth"
+    gt.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "format_version": RAW_CORPUS_VERSION,
+        "generator": "d3dfacs.synth",
+        "preset": spec.name, "seed": seed, "overrides": overrides, "format": format,
+        "resolution": list(resolution), "n_vertices_target": n_vertices,
+        "units": {"canonical_mm": "mm", "landmarks_mm": "mm", "landmarks_px": "px (x=col, y=row)",
+                  "head_pose": "4x4 rigid, mm, x' = R x + t", "canonical_param": "(a_mm, h_mm)",
+                  "ply_vertices": "m"},
+        "canonical_param": "a_mm = 80 mm * cylinder angle about the head axis (positive to the "
+                           "subject's left), h_mm = height on the neutral face",
+        "landmark_names": list(LANDMARK_NAMES),
+        "supported_codes": list(SUPPORTED_CODES),
+        "interactions": ["+".join(map(str, k)) for k in INTERACTIONS],
+        "annotator_noise_px_at_1280": ANNOTATOR_NOISE_PX,
+    }
+    (gt / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
