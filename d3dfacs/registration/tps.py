@@ -216,8 +216,18 @@ def _upsample_matrix(length: int, nodes: np.ndarray, step: int, cubic: bool) -> 
     return out
 
 
+def default_grid_step(shape: tuple[int, int]) -> int:
+    """Grid spacing that keeps the grid error under the documented bound.
+
+    Facial deformation scales with the UV map, so the spacing does too:
+    ``min(rows, cols) // 64`` clipped to 2..8 (2 at 128x160, 4 at 256x320,
+    8 at 512x640 and above).
+    """
+    return int(np.clip(min(int(shape[0]), int(shape[1])) // 64, 2, 8))
+
+
 def dense_tps_warp(src_pts: np.ndarray, dst_pts: np.ndarray, shape: tuple[int, int], *,
-                   grid_step: int = 8, smoothing: float = 0.0,
+                   grid_step: int | None = None, smoothing: float = 0.0,
                    interpolation: str = "cubic", exact_at_controls: bool = True) -> np.ndarray:
     """Dense warp field of the spline from ``src_pts`` to ``dst_pts``.
 
@@ -229,9 +239,10 @@ def dense_tps_warp(src_pts: np.ndarray, dst_pts: np.ndarray, shape: tuple[int, i
         The same points in the image to be sampled (e.g. frame t).
     shape : (rows, cols)
         Output grid.
-    grid_step : int
+    grid_step : int, optional
         Spacing in px of the coarse grid where the spline is evaluated
-        exactly; 1 evaluates every pixel exactly (slow).
+        exactly; 1 evaluates every pixel exactly (slow). Default
+        :func:`default_grid_step`.
     smoothing : float
         See :func:`fit_tps`.
     interpolation : {"cubic", "linear"}
@@ -254,6 +265,9 @@ def dense_tps_warp(src_pts: np.ndarray, dst_pts: np.ndarray, shape: tuple[int, i
     rows, cols = int(shape[0]), int(shape[1])
     if rows < 1 or cols < 1:
         raise ParameterError(f"shape must be positive, got {shape}")
+    if grid_step is None:
+        grid_step = default_grid_step((rows, cols))
+    grid_step = int(grid_step)
     if grid_step < 1:
         raise ParameterError(f"grid_step must be >= 1, got {grid_step}")
     if interpolation not in ("cubic", "linear"):

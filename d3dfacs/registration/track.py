@@ -194,7 +194,7 @@ def _feature_points(image: np.ndarray, n_points: int, mask: np.ndarray | None,
 def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray | None = None,
                  *, landmarks_index: int = 0, n_points: int = 150, mask: np.ndarray | None = None,
                  min_distance_px: float | None = None, window: int = 15, levels: int = 3,
-                 min_eigenvalue: float = 1e-4, grid_step: int = 8,
+                 min_eigenvalue: float = 1e-4, grid_step: int | None = None,
                  smoothing: float = 0.0) -> TrackResult:
     """Sparse LK tracking regularised by a thin-plate spline.
 
@@ -348,7 +348,7 @@ def track_aam_landmarks(frames, annotated: dict, *, reference_scale: float = 64.
     return landmarks, fit_residual, converged, reinitialised, aam
 
 
-def _tps_warps(landmarks: np.ndarray, neutral_index: int, shape, grid_step: int,
+def _tps_warps(landmarks: np.ndarray, neutral_index: int, shape, grid_step,
                smoothing: float) -> np.ndarray:
     n = len(landmarks)
     warps = np.empty((n,) + tuple(shape) + (2,), np.float32)
@@ -362,7 +362,7 @@ def _tps_warps(landmarks: np.ndarray, neutral_index: int, shape, grid_step: int,
 
 
 def track_aam_tps(frames, neutral_index: int = 0, annotated: dict | None = None, *,
-                  grid_step: int = 8, smoothing: float = 0.0, **aam_params) -> TrackResult:
+                  grid_step: int | None = None, smoothing: float = 0.0, **aam_params) -> TrackResult:
     """The paper's AAM + TPS method.
 
     Parameters
@@ -430,7 +430,7 @@ def residual_flow(neutral: np.ndarray, registered: np.ndarray, valid: np.ndarray
 
 
 def track_aam_flow(frames, neutral_index: int = 0, annotated: dict | None = None, *,
-                   grid_step: int = 8, smoothing: float = 0.0, flow_smooth_px: float = 6.0,
+                   grid_step: int | None = None, smoothing: float = 0.0, flow_smooth_px: float = 6.0,
                    max_flow_px: float = 3.0, mask: np.ndarray | None = None,
                    **aam_params) -> TrackResult:
     """AAM + TPS, refined by a residual flow straight to the neutral frame.
@@ -532,7 +532,7 @@ def select_neutral(images, method: str = "first", *, index: int | None = None,
 
 
 def register_to_template(neutral_landmarks: np.ndarray, template_landmarks: np.ndarray,
-                         shape: tuple[int, int], *, grid_step: int = 8,
+                         shape: tuple[int, int], *, grid_step: int | None = None,
                          smoothing: float = 0.0) -> np.ndarray:
     """Step 3: the global warp of a sequence's neutral frame to the template.
 

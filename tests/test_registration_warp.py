@@ -1,0 +1,90 @@
+"""Warp fields: identity, composition, inversion, resampling and fold counting."""
+import numpy as np
+import pytest
+
+from d3dfacs.errors import ParameterError
+from d3dfacs.registration.warp import (compose, count_folds, fold_mask, identity_warp,
+                                       invert_warp, jacobian_determinant, resample)
+
+
+def smooth_warp(shape, amplitude=3.0):
+    grid = identity_warp(shape)
+    rows, cols = shape
+    x, y = grid[..., 0], grid[..., 1]
+    dx = amplitude * np.sin(2 * np.pi * y / rows) * np.cos(np.pi * x / cols)
+    dy = amplitude * np.cos(2 * np.pi * x / cols)
+    return grid + np.stack([dx, dy], -1).astype(np.float32)
+
+
+def test_identity_layout():
+    w = identity_warp((3, 4))
+    assert w.shape == (3, 4, 2) and w.dtype == np.float32
+    assert w[2, 3, 0] == 3 and w[2, 3, 1] == 2
+
+
+def test_compose_with_identity_is_exact():
+    shape = (40, 50)
+    w = smooth_warp(shape)
+    ident = identity_warp(shape)
+    assert np.abs(compose(w, ident) - w).max() < 1e-4
+    assert np.abs(compose(ident, w) - w).max() < 1e-4
+
+
+def test_compose_translations_adds_them():
+    shape = (30, 30)
+    a = identity_warp(shape) + np.float32([1.5, -2.0])
+    b = identity_warp(shape) + np.float32([0.25, 0.75])
+    ab = compose(a, b)
+    assert np.abs(ab - (identity_warp(shape) + np.float32([1.75, -1.25]))).max() < 1e-4
+
+
+def test_invert_then_compose_gives_identity():
+    shape = (60, 80)
+    w = smooth_warp(shape, 2.0)
+    inv = invert_warp(w)
+    round_trip = compose(inv, w)  # over w's grid, positions via w then inverse
+    interior = (slice(5, -5), slice(5, -5))
+    assert np.abs(round_trip - identity_warp(shape))[interior].max() < 0.05
+
+
+def test_resample_dtypes_and_translation():
+    shape = (20, 24)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
+    xyz = rng.normal(size=shape + (3,)).astype(np.float32)
+    mask = np.zeros(shape, bool)
+    mask[5:10, 6:12] = True
+    shift = identity_warp(shape) + np.float32([2.0, 1.0])  # sample 2 right, 1 down
+    out = resample(rgb, shift)
+    assert out.dtype == np.uint8 and out.shape == rgb.shape
+    assert np.array_equal(out[:-1, :-2], rgb[1:, 2:])
+    out_xyz = resample(xyz, shift)
+    assert out_xyz.dtype == np.float32
+    assert np.abs(out_xyz[:-1, :-2] - xyz[1:, 2:]).max() < 1e-6
+    out_mask = resample(mask, shift)
+    assert out_mask.dtype == bool and out_mask.sum() == mask.sum()
+    assert out_mask[4:9, 4:10].all()
+    many = rng.normal(size=shape + (7,)).astype(np.float32)
+    assert np.abs(resample(many, shift)[:-1, :-2] - many[1:, 2:]).max() < 1e-6
+
+
+def test_fold_counting_zero_on_smooth_and_finds_planted_fold():
+    shape = (64, 64)
+    smooth = smooth_warp(shape, 3.0)
+    assert count_folds(smooth) == 0
+    assert np.abs(jacobian_determinant(identity_warp(shape)) - 1).max() < 1e-9
+    folded = identity_warp(shape)
+    # Columns 20..29 mapped in reverse order: a 10-px-wide fold.
+    folded[:, 20:30, 0] = folded[:, 20:30, 0][:, ::-1]
+    mask = fold_mask(folded)
+    assert count_folds(folded) == mask.sum()
+    assert mask[:, 20:29].all()
+    assert not mask[:, :19].any() and not mask[:, 31:].any()
+    region = np.zeros(shape, bool)
+    region[:32] = True
+    assert count_folds(folded, region) == mask[:32].sum()
+
+
+def test_bad_warp_shape_raises():
+    with pytest.raises(ParameterError):
+        resample(np.zeros((4, 4)), np.zeros((4, 4, 3)))
