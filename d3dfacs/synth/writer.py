@@ -161,11 +161,15 @@ def _resolve_plan(preset: Preset, seed: int, subjects, sequences) -> list[tuple[
         if isinstance(sequences, (int, np.integer)):
             if sequences < 1:
                 raise ParameterError("synth: sequences must be at least 1")
-            kept, count = [], {}
-            for s, f, c in plan:
-                count[s] = count.get(s, 0) + 1
-                if count[s] <= sequences:
-                    kept.append((s, f, c))
+            # an evenly spread subset, so a cut-down paper corpus still mixes
+            # single codes and combinations
+            kept = []
+            for name in dict.fromkeys(s for s, _, _ in plan):
+                own = [row for row in plan if row[0] == name]
+                if len(own) > sequences:
+                    picks = np.unique(np.round(np.linspace(0, len(own) - 1, int(sequences))))
+                    own = [own[int(i)] for i in picks]
+                kept += own
             plan = kept
         else:
             names = list(dict.fromkeys(s for s, _, _ in plan))
