@@ -31,6 +31,8 @@ def configure(parser) -> None:
     group.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler's address")
     group.add_argument("--dask-local", type=int, metavar="N",
                        help="start a Dask LocalCluster with N worker processes")
+    parser.add_argument("--commit-every", type=float, default=5.0, metavar="SECONDS",
+                        help="commit finished sequences at least this often (default 5)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -55,7 +57,8 @@ def run(args) -> int:
     report = run_transform(
         store, transform, where=args.where, params=params, force=args.force,
         executor="serial" if args.serial else "process", workers=args.workers,
-        scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet)
+        scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet,
+        commit_every_s=args.commit_every)
     print(report.summary_line())
     for sequence_id, error in {**report.failed, **report.blocked}.items():
         print(f"  {sequence_id}: {error}", file=sys.stderr)

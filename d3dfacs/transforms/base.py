@@ -118,6 +118,23 @@ class Transform:
                 f"{self.name}: unknown parameter(s) {unknown}; known: {sorted(known)}")
         return {name: p.convert(given.get(name, p.default)) for name, p in known.items()}
 
+    def input_steps(self, params: Mapping[str, Any]) -> tuple[str, ...]:
+        """The steps whose outputs for the same sequence this transform reads.
+
+        Static (``reads``) unless a subclass makes it depend on parameters,
+        as ``register_global`` does with its ``method``.
+        """
+        return self.reads
+
+    def extra_inputs(self, store, sequence: Mapping[str, Any], params: Mapping[str, Any],
+                     derived) -> dict[str, tuple[str, str]]:
+        """Inputs from other sequences: ``{label: (array_prefix, fingerprint)}``.
+
+        Their fingerprints enter this output's fingerprint, so a change there
+        makes it stale. Raise :class:`ParameterError` when one is missing.
+        """
+        return {}
+
     def output(self, name: str) -> OutputSpec:
         for spec in self.writes:
             if spec.name == name:

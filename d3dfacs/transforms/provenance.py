@@ -38,13 +38,16 @@ def status(store, steps: list[str] | None = None) -> pd.DataFrame:
 
 
 def _state(store, transform, sequence, derived) -> dict:
+    """State of one output, judged against the parameters it was made with."""
     key = (sequence["sequence_id"], transform.name)
     row = {"step": transform.name, "sequence_id": sequence["sequence_id"],
            "fingerprint": "", "created_at": pd.NaT}
-    fps, _, problem = input_state(store, transform, sequence, derived)
     if key not in derived.index:
+        _, _, problem = input_state(store, transform, sequence, derived)
         return {**row, "state": "missing", "detail": problem}
     record = derived.loc[key]
+    params = transform.resolve_params(json.loads(record["params_json"] or "{}"))
+    fps, _, problem = input_state(store, transform, sequence, derived, params)
     row.update(fingerprint=record["fingerprint"], created_at=record["created_at"])
     if record["status"] == "failed":
         return {**row, "state": "failed", "detail": str(record["error"]).splitlines()[0]}

@@ -15,6 +15,7 @@ The rules that keep a store consistent whichever executor runs the work:
 from __future__ import annotations
 
 import json
+import os
 import time
 import traceback
 import uuid
@@ -165,6 +166,8 @@ def execute_task(spec: TaskSpec) -> TaskResult:
     from . import get_transform
 
     started = time.perf_counter()
+    # A testing aid for fault tests (kill a run mid-way): a pause per task.
+    time.sleep(float(os.environ.get("D3DFACS_TASK_DELAY_S", "0") or 0))
     try:
         store = Store.open(spec.store_url, storage_options=spec.storage_options, mode="r+")
         transform = get_transform(spec.transform)
@@ -204,14 +207,16 @@ def current_outputs(store) -> pd.DataFrame:
 
 
 def input_state(store, transform: Transform, sequence: Mapping[str, Any],
-                derived: pd.DataFrame) -> tuple[dict, dict, str]:
+                derived: pd.DataFrame, params: Mapping[str, Any] | None = None
+                ) -> tuple[dict, dict, str]:
     """Fingerprints and array prefixes of a sequence's inputs.
 
     Returns ``(fingerprints, prefixes, problem)``; ``problem`` is empty when
     every input is available.
     """
+    params = transform.resolve_params(params) if params is None else params
     fingerprints, prefixes = {}, {}
-    for step in transform.reads:
+    for step in transform.input_steps(params):
         if step == RAW_STEP:
             fingerprints[step] = str(sequence["content_hash"])
             prefixes[step] = str(sequence["array_prefix"])
@@ -222,6 +227,13 @@ def input_state(store, transform: Transform, sequence: Mapping[str, Any],
         row = derived.loc[key]
         fingerprints[step] = str(row["fingerprint"])
         prefixes[step] = str(row["array_path"])
+    try:
+        extra = transform.extra_inputs(store, sequence, params, derived)
+    except ParameterError as error:
+        return fingerprints, prefixes, str(error)
+    for label, (prefix, fp) in extra.items():
+        fingerprints[label] = fp
+        prefixes[label] = prefix
     return fingerprints, prefixes, ""
 
 
@@ -237,7 +249,7 @@ def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
     tasks = []
     for sequence in selection.to_dict("records"):
         sequence_id = sequence["sequence_id"]
-        fps, prefixes, problem = input_state(store, transform, sequence, derived)
+        fps, prefixes, problem = input_state(store, transform, sequence, derived, params)
         if problem:
             report.blocked[sequence_id] = problem
             continue

@@ -1,0 +1,148 @@
+"""What the Step 2 registration transforms share: inputs, outputs, writing.
+
+Every method (``lk``, ``lk_tps``, ``aam_tps``, ``aam_flow``) writes the same
+arrays, so they can be compared on equal terms:
+
+- ``warp (frame, v, u, 2) float32`` px: over the neutral frame's UV pixels,
+  the position in frame t showing the same skin point;
+- ``landmarks (frame, landmark, xy) float32`` px, tracked in each frame;
+- ``texture``, ``image3d`` and ``mask``: each frame resampled into the
+  neutral frame's UV space;
+- per-frame quality: ``residual`` (RMS grey difference to the neutral),
+  ``folds`` (folded warp pixels), ``converged``, ``reinitialised``, and,
+  when ground truth was ingested, ``landmark_error_px`` (mean Euclidean
+  distance of the tracked to the true landmarks);
+- ``neutral_index (1,) int32``, the neutral frame's position.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ParameterError
+from ..image3d import image3d_array_kwargs, mask_array_kwargs
+from ..registration.track import select_neutral
+from ..registration.warp import resample
+from .base import RAW_STEP, OutputSpec, Param
+
+RASTERISE_STEP = "rasterise"
+
+NEUTRAL_PARAMS = (
+    Param("neutral", str, "first", choices=("first", "index", "least_deformed"),
+          help="the neutral frame: the first, a given index, or the least deformed "
+               "(closest to the sequence's per-pixel median texture over the face)"),
+    Param("neutral_index", int, 0, minimum=0, help="with neutral=index: its 0-based position"),
+)
+
+
+def _image3d_kwargs(shape, params):
+    return image3d_array_kwargs(precision_mm=0.01, shape=shape)
+
+
+def _mask_kwargs(shape, params):
+    return mask_array_kwargs(shape[1:3])
+
+
+def _frame_chunks(shape, params):
+    return {"chunks": (1,) + tuple(shape[1:])}
+
+
+def _whole(shape, params):
+    return {"chunks": tuple(shape)}
+
+
+def registration_outputs() -> tuple[OutputSpec, ...]:
+    return (
+        OutputSpec("warp", "float32", ("frame", "v", "u", "xy"), "px", _frame_chunks),
+        OutputSpec("landmarks", "float32", ("frame", "landmark", "xy"), "px", _whole),
+        OutputSpec("texture", "uint8", ("frame", "v", "u", "rgb"), "", _frame_chunks),
+        OutputSpec("image3d", "float32", ("frame", "v", "u", "xyz"), "mm", _image3d_kwargs),
+        OutputSpec("mask", "bool", ("frame", "v", "u"), "", _mask_kwargs),
+        OutputSpec("residual", "float32", ("frame",), "grey level in [0, 1]", _whole),
+        OutputSpec("folds", "int32", ("frame",), "pixels", _whole),
+        OutputSpec("converged", "bool", ("frame",), "", _whole),
+        OutputSpec("reinitialised", "bool", ("frame",), "", _whole),
+        OutputSpec("landmark_error_px", "float32", ("frame",), "px", _whole),
+        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+    )
+
+
+def annotated_frames(inputs) -> dict[int, np.ndarray]:
+    """The sequence's landmark annotations, keyed by frame position."""
+    if not inputs.has(RAW_STEP, "annotations/landmarks_px"):
+        return {}
+    points = inputs.array(RAW_STEP, "annotations/landmarks_px")[...]
+    numbers = inputs.array(RAW_STEP, "annotations/frames")[...]
+    position = {int(f): i for i, f in enumerate(inputs.frames)}
+    return {position[int(f)]: p.astype(np.float64) for f, p in zip(numbers, points)
+            if int(f) in position}
+
+
+def first_annotation(inputs) -> tuple[int, np.ndarray]:
+    """The earliest annotated frame: where the paper initialises tracking."""
+    annotated = annotated_frames(inputs)
+    if not annotated:
+        raise ParameterError(f"{inputs.sequence['sequence_id']}: no landmark annotations "
+                             "to initialise the tracked points")
+    index = min(annotated)
+    return index, annotated[index]
+
+
+def choose_neutral(textures: np.ndarray, masks: np.ndarray, params) -> int:
+    if params["neutral"] == "least_deformed":
+        return select_neutral(textures, "least_deformed", mask=masks.all(axis=0))
+    return select_neutral(textures, params["neutral"], index=params["neutral_index"])
+
+
+def landmark_error_px(inputs, landmarks: np.ndarray | None) -> np.ndarray:
+    n = len(inputs.frames)
+    if landmarks is None or not inputs.has(RAW_STEP, "groundtruth/landmarks_px"):
+        return np.full(n, np.nan, np.float32)
+    truth = inputs.array(RAW_STEP, "groundtruth/landmarks_px")[...]
+    return np.linalg.norm(landmarks - truth, axis=-1).mean(axis=1).astype(np.float32)
+
+
+def write_resampled(outputs, warps, textures, image3d, masks) -> None:
+    """Write ``warp`` and each frame's texture, 3D image and mask resampled by it."""
+    n = len(warps)
+    rows, cols = warps.shape[1:3]
+    warp_out = outputs.create("warp", (n, rows, cols, 2))
+    texture_out = outputs.create("texture", (n, rows, cols, 3))
+    image3d_out = outputs.create("image3d", (n, rows, cols, 3))
+    mask_out = outputs.create("mask", (n, rows, cols))
+    for i in range(n):
+        warp = warps[i]
+        warp_out[i] = warp
+        texture_out[i] = resample(textures[i], warp)
+        registered_mask = resample(masks[i], warp)
+        mask_out[i] = registered_mask
+        image3d_out[i] = np.where(registered_mask[..., None], resample(image3d[i], warp), 0)
+
+
+def write_registration(inputs, outputs, result, textures, image3d, masks) -> dict:
+    """Write a :class:`~d3dfacs.registration.track.TrackResult` and the
+    frames resampled by it; returns the summary figures."""
+    n = len(textures)
+    write_resampled(outputs, result.warps, textures, image3d, masks)
+    landmarks = (result.landmarks if result.landmarks is not None
+                 else np.full((n, 47, 2), np.nan, np.float32))
+    errors = landmark_error_px(inputs, result.landmarks)
+    for name, values in (("landmarks", landmarks), ("residual", result.residual),
+                         ("folds", result.folds), ("converged", result.converged),
+                         ("reinitialised", result.reinitialised),
+                         ("landmark_error_px", errors),
+                         ("neutral_index", np.array([result.neutral_index], np.int32))):
+        outputs.create(name, np.shape(values))[...] = values
+    return {"n_frames": int(n), "neutral_index": int(result.neutral_index),
+            "mean_residual": float(np.nanmean(result.residual)),
+            "folds": int(np.sum(result.folds)),
+            "not_converged": int(np.sum(~np.asarray(result.converged))),
+            "reinitialised": int(np.sum(result.reinitialised)),
+            "mean_landmark_error_px": float(np.nanmean(errors)) if np.isfinite(errors).any() else None}
+
+
+def load_sequence(inputs):
+    """Raw textures and Step 1's 3D images and masks, whole, in memory."""
+    textures = inputs.array(RAW_STEP, "texture")[...]
+    image3d = inputs.array(RASTERISE_STEP, "image3d")[...]
+    masks = inputs.array(RASTERISE_STEP, "mask")[...]
+    return textures, image3d, masks

@@ -1,0 +1,36 @@
+"""Step 2, ``lk``: concatenated pyramidal Lucas-Kanade flow (Blanz & Vetter
+extended to sequences; the paper's "Optical Flow"). Expected to drift."""
+from __future__ import annotations
+
+from ..registration.track import track_lk
+from ._register import (NEUTRAL_PARAMS, RASTERISE_STEP, choose_neutral, first_annotation,
+                        load_sequence, registration_outputs, write_registration)
+from .base import RAW_STEP, Param, Transform
+
+LK_PARAMS = (
+    Param("step", int, 4, minimum=1, maximum=64, help="grid spacing of the dense LK, px"),
+    Param("window", int, 15, minimum=3, maximum=101, help="LK window size, px"),
+    Param("levels", int, 3, minimum=0, maximum=8, help="pyramid levels"),
+    Param("smooth_px", float, 4.0, minimum=0.0, help="spatial smoothing of each flow field, px"),
+    Param("temporal_radius", int, 1, minimum=0, maximum=10,
+          help="temporal smoothing: average over this many neighbouring flow fields"),
+)
+
+
+class LucasKanade(Transform):
+    def compute(self, inputs, outputs, params):
+        textures, image3d, masks = load_sequence(inputs)
+        neutral = choose_neutral(textures, masks, params)
+        start, landmarks = first_annotation(inputs)
+        result = track_lk(list(textures), neutral, landmarks, landmarks_index=start,
+                          step=params["step"], window=params["window"], levels=params["levels"],
+                          smooth_px=params["smooth_px"],
+                          temporal_radius=params["temporal_radius"])
+        return write_registration(inputs, outputs, result, textures, image3d, masks)
+
+
+TRANSFORM = LucasKanade(
+    name="lk", version="1",
+    description="Register each frame to the neutral by concatenated pyramidal LK flow.",
+    params=NEUTRAL_PARAMS + LK_PARAMS, reads=(RAW_STEP, RASTERISE_STEP),
+    writes=registration_outputs(), extra={"order": 2})
