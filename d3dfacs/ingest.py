@@ -35,6 +35,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.compute as pc
 
 from . import catalogue
@@ -625,11 +626,12 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
     first_shape = None
     for index, files in enumerate(spec.frames):
         mesh_path = raw / files.mesh
-        mesh = read_obj(mesh_path)
+        mesh = read_obj(mesh_path, source=files.mesh)
         _check_mesh(mesh, mesh_path, files.mesh)
         fv = np.asarray(mesh.faces_v, dtype=np.int32)
         fvt = fv if mesh.faces_vt is None else np.asarray(mesh.faces_vt, dtype=np.int32)
-        image = read_bmp(raw / files.texture)
+        image = read_bmp(raw / files.texture, source=files.texture,
+                         expected_shape=None if first_shape is None else first_shape[:2])
         if first_shape is None:
             first_shape = image.shape
             texture = store.create_array(group, "texture", (len(spec.frames),) + image.shape,
@@ -888,10 +890,25 @@ def _commit(store: Store, batch: _Batch, subject_info: pd.DataFrame, view: pd.Da
     if not touched:
         for name in ("sequences", "frames", "au_codes", "annotations"):
             del updates[name]
-        if not batch.errors and not batch.clear_global:
-            del updates["ingest_errors"]
+        if _same_rows(store.refresh().arrow_table("ingest_errors").filter(error_filter),
+                      updates["ingest_errors"]) and _same_rows(
+                store.arrow_table("subjects"), catalogue.conform("subjects", updates["subjects"])):
+            return None  # a rerun over unchanged files: no new catalogue version
     message = f"ingest: {len(batch.sequences)} sequence(s), {len(touched) - len(batch.sequences)} quarantined"
     return store.commit(updates, replace_rows_where=where, message=message)
+
+
+def _same_rows(current: "pa.Table", new: "pa.Table") -> bool:
+    """Equal as sets of rows, ignoring timestamps."""
+    drop = [c for c in ("at", "ingested_at") if c in current.column_names]
+    a = current.drop_columns(drop).to_pandas()
+    b = new.drop_columns(drop).to_pandas()
+    if len(a) != len(b):
+        return False
+    key = list(a.columns)
+    a = a.astype(str).sort_values(key).reset_index(drop=True)
+    b = b.astype(str).sort_values(key).reset_index(drop=True)
+    return a.equals(b)
 
 
 def _subjects_table(info: pd.DataFrame, view: pd.DataFrame) -> pd.DataFrame:

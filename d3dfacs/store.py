@@ -45,12 +45,12 @@ ROOT_ATTR = "d3dfacs_store"
 KEEP_VERSIONS = 5
 LOCK_TIMEOUT_S = 60.0
 
-#: Array chunking and compression, chosen by ``benchmarks/bench_ingest.py``
-#: (numbers in ``schemas/store.md``): one frame per texture chunk, ~1 MiB
-#: chunks of ragged mesh rows, zstd level 3 (blosc-lz4 writes faster but
-#: stores mesh floats ~20% larger; zstd 9 costs 3x the time for ~3%).
-TEXTURE_CODEC = {"name": "zstd", "level": 3}
-MESH_CODEC = {"name": "zstd", "level": 3}
+#: Array compression, chosen by ``benchmarks/bench_ingest.py`` (numbers in
+#: ``schemas/store.md``): blosc-zstd level 3 with bit-shuffle stores
+#: photo-like textures 1.35x and mesh floats 1.45x smaller at 110-190 MB/s,
+#: where plain zstd-3 gets 1.19x/1.11x and blosc-lz4 1.00x/1.32x.
+TEXTURE_CODEC = {"cname": "zstd", "clevel": 3, "shuffle": "bitshuffle"}
+MESH_CODEC = {"cname": "zstd", "clevel": 3, "shuffle": "bitshuffle"}
 TARGET_CHUNK_BYTES = 1 << 20
 
 
@@ -84,7 +84,7 @@ def default_chunks(shape: Sequence[int], dtype: np.dtype,
 def default_compressor(dtype: np.dtype, dimension_names: Sequence[str]):
     """Zarr v3 compressor for an array (see :data:`TEXTURE_CODEC`)."""
     spec = TEXTURE_CODEC if "rgb" in tuple(dimension_names or ()) else MESH_CODEC
-    return zarr.codecs.ZstdCodec(level=spec["level"])
+    return zarr.codecs.BloscCodec(**spec)
 
 
 class Store:
