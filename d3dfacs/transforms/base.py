@@ -118,6 +118,14 @@ class Transform:
                 f"{self.name}: unknown parameter(s) {unknown}; known: {sorted(known)}")
         return {name: p.convert(given.get(name, p.default)) for name, p in known.items()}
 
+    def step_name(self, params: Mapping[str, Any]) -> str:
+        """The ``derived.step`` its outputs are catalogued under.
+
+        The transform's name, unless several outputs of it must coexist per
+        sequence (``build_model`` names the step after the model).
+        """
+        return self.name
+
     def input_steps(self, params: Mapping[str, Any]) -> tuple[str, ...]:
         """The steps whose outputs for the same sequence this transform reads.
 
@@ -171,3 +179,34 @@ def fingerprint(name: str, version: str, params: Mapping[str, Any],
                           "inputs": dict(sorted(input_fingerprints.items()))},
                          sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()
+
+
+AGGREGATE_ID = "*"
+
+
+@dataclass(frozen=True)
+class AggregateTransform(Transform):
+    """A transform over the whole selection at once (Procrustes, PCA models).
+
+    It writes per-sequence outputs, like any transform, plus one group of
+    outputs for the selection (a mean shape, a model) catalogued as the
+    ``derived`` row with ``sequence_id == "*"``. Its fingerprint covers every
+    selected sequence's inputs, so a change in any makes all of it stale.
+    It runs in the coordinator process, streaming from the store.
+    """
+
+    def compute_all(self, store, inputs: list, outputs: list, aggregate_group,
+                    params: Mapping[str, Any]) -> tuple[list[dict], dict]:
+        """Compute the selection.
+
+        Parameters
+        ----------
+        inputs, outputs : lists of SequenceInputs and OutputSink, one per sequence
+        aggregate_group : zarr.Group
+            Where the selection-wide outputs go.
+
+        Returns
+        -------
+        (per-sequence summaries, selection summary)
+        """
+        raise NotImplementedError

@@ -29,18 +29,31 @@ def status(store, steps: list[str] | None = None) -> pd.DataFrame:
     sequences = store.table("sequences")
     derived = current_outputs(store)
     rows = []
-    for name in steps or available():
+    for name in available():
         transform = get_transform(name)
-        for sequence in sequences.to_dict("records"):
-            rows.append(_state(store, transform, sequence, derived))
+        for step in _catalogued_steps(transform, derived):
+            if steps and step not in steps and name not in steps:
+                continue
+            for sequence in sequences.to_dict("records"):
+                rows.append(_state(store, transform, step, sequence, derived))
     return pd.DataFrame(rows, columns=["step", "sequence_id", "state", "detail",
                                        "fingerprint", "created_at"])
 
 
-def _state(store, transform, sequence, derived) -> dict:
+def _catalogued_steps(transform, derived) -> list[str]:
+    """A transform's step names: its own, or those it catalogued under names
+    made from its parameters (one per model, for ``build_model``)."""
+    prefix = transform.extra.get("step_prefix")
+    if not prefix:
+        return [transform.name]
+    found = sorted({s for s in derived["step"] if s.startswith(prefix)})
+    return found or [transform.name]
+
+
+def _state(store, transform, step, sequence, derived) -> dict:
     """State of one output, judged against the parameters it was made with."""
-    key = (sequence["sequence_id"], transform.name)
-    row = {"step": transform.name, "sequence_id": sequence["sequence_id"],
+    key = (sequence["sequence_id"], step)
+    row = {"step": step, "sequence_id": sequence["sequence_id"],
            "fingerprint": "", "created_at": pd.NaT}
     if key not in derived.index:
         _, _, problem = input_state(store, transform, sequence, derived)

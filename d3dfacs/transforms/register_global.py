@@ -34,7 +34,15 @@ def _neutral_landmarks(store, prefix: str) -> np.ndarray:
     return np.asarray(landmarks, np.float64)
 
 
+def global_step(method: str) -> str:
+    """The step the global registration of ``method`` is catalogued under."""
+    return f"global_{method}"
+
+
 class RegisterGlobal(Transform):
+    def step_name(self, params):
+        return global_step(params["method"])
+
     def input_steps(self, params):
         return (RAW_STEP, RASTERISE_STEP, params["method"])
 
@@ -58,6 +66,7 @@ class RegisterGlobal(Transform):
         textures, image3d, masks = load_sequence(inputs)
         write_resampled(outputs, warps, textures, image3d, masks)
         outputs.create("template_warp", template_warp.shape)[...] = template_warp
+        outputs.create("neutral_index", (1,))[...] = inputs.array(method, "neutral_index")[...]
         folds = np.array([count_folds(w) for w in warps], np.int32)
         outputs.create("folds", folds.shape)[...] = folds
         return {"n_frames": int(len(warps)), "folds": int(folds.sum()),
@@ -80,5 +89,6 @@ TRANSFORM = RegisterGlobal(
         OutputSpec("mask", "bool", ("frame", "v", "u"), "", _mask_kwargs),
         OutputSpec("template_warp", "float32", ("v", "u", "xy"), "px", _whole),
         OutputSpec("folds", "int32", ("frame",), "pixels", _whole),
+        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
     ),
-    extra={"order": 6})
+    extra={"order": 6, "step_prefix": "global_"})

@@ -29,7 +29,7 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import D3dfacsError, ParameterError
-from .base import RAW_STEP, Transform, fingerprint
+from .base import AGGREGATE_ID, RAW_STEP, AggregateTransform, Transform, fingerprint
 
 
 @dataclass(frozen=True)
@@ -245,7 +245,8 @@ def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
     frames = store.table("frames")
     frame_lists = frames.sort_values(["sequence_id", "frame"]).groupby("sequence_id")["frame"]
     frame_lists = {k: [int(f) for f in v] for k, v in frame_lists}
-    report = RunReport(transform.name, selected=len(selection))
+    step = transform.step_name(params)
+    report = RunReport(step, selected=len(selection))
     tasks = []
     for sequence in selection.to_dict("records"):
         sequence_id = sequence["sequence_id"]
@@ -254,7 +255,7 @@ def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
             report.blocked[sequence_id] = problem
             continue
         fp = fingerprint(transform.name, transform.version, params, fps)
-        key = (sequence_id, transform.name)
+        key = (sequence_id, step)
         if (not force and key in derived.index and derived.loc[key, "status"] == "done"
                 and derived.loc[key, "fingerprint"] == fp):
             report.up_to_date.append(sequence_id)
@@ -264,7 +265,7 @@ def plan(store, transform: Transform, params: Mapping[str, Any], where=None,
             transform=transform.name, params=dict(params), sequence_id=sequence_id,
             sequence=_plain(sequence), frames=frame_lists.get(sequence_id, []),
             input_prefixes=prefixes, input_fingerprints=fps,
-            output_prefix=_output_prefix(store, sequence_id, transform.name, fp, derived),
+            output_prefix=_output_prefix(store, sequence_id, step, fp, derived),
             fingerprint=fp))
     return tasks, report
 
@@ -300,7 +301,7 @@ def _derived_rows(transform: Transform, specs: Mapping[str, TaskSpec],
     for result in results:
         spec = specs[result.sequence_id]
         rows.append({
-            "sequence_id": result.sequence_id, "step": transform.name,
+            "sequence_id": result.sequence_id, "step": transform.step_name(spec.params),
             "array_path": result.output_prefix, "fingerprint": result.fingerprint,
             "input_fingerprints": [f"{k}:{v}" for k, v in sorted(spec.input_fingerprints.items())],
             "params_json": json.dumps(spec.params, sort_keys=True),
@@ -391,6 +392,9 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
     if executor not in ("process", "serial"):
         raise ParameterError(f"unknown executor {executor!r}: serial or process "
                              "(or give scheduler= / dask_local= for Dask)")
+    if isinstance(transform, AggregateTransform):
+        return run_aggregate(store, transform, resolved, where=where, force=force,
+                             progress=progress)
     tasks, report = plan(store, transform, resolved, where, force)
     specs = {spec.sequence_id: spec for spec in tasks}
     started = time.perf_counter()
@@ -425,6 +429,65 @@ def _record(report: RunReport, result: TaskResult) -> None:
 def _commit(store, transform: Transform, specs, results: list[TaskResult]) -> None:
     rows = _derived_rows(transform, specs, results)
     store.replace_derived(rows, message=f"{transform.name}: {len(rows)} sequence(s)")
+
+
+def run_aggregate(store, transform: AggregateTransform, params: Mapping[str, Any], *,
+                  where=None, force: bool = False, progress: bool = True) -> RunReport:
+    """Run a selection-wide transform in this process (see :class:`AggregateTransform`)."""
+    started = time.perf_counter()
+    tasks, report = plan(store, transform, params, where, force=True)
+    step = transform.step_name(params)
+    if not tasks:
+        return report
+    aggregate_inputs = {spec.sequence_id: fingerprint(transform.name, transform.version, params,
+                                                      spec.input_fingerprints)
+                        for spec in tasks}
+    agg_fp = fingerprint(transform.name, transform.version, params, aggregate_inputs)
+    derived = current_outputs(store)
+    if not force and (AGGREGATE_ID, step) in derived.index and \
+            derived.loc[(AGGREGATE_ID, step), "fingerprint"] == agg_fp and \
+            derived.loc[(AGGREGATE_ID, step), "status"] == "done":
+        report.up_to_date = [spec.sequence_id for spec in tasks]
+        return report
+    tasks = [TaskSpec(**{**asdict(spec), "fingerprint": agg_fp,
+                         "output_prefix": _output_prefix(store, spec.sequence_id, step,
+                                                         agg_fp, derived)})
+             for spec in tasks]
+    agg_prefix = f"aggregates/{step}/{agg_fp[:16]}"
+    if (AGGREGATE_ID, step) in derived.index and \
+            derived.loc[(AGGREGATE_ID, step), "array_path"] == agg_prefix:
+        agg_prefix += f"-{uuid.uuid4().hex[:8]}"
+    inputs = [SequenceInputs(store, spec) for spec in tasks]
+    sinks = [OutputSink(store, transform, spec) for spec in tasks]
+    group = store.begin_prefix(agg_prefix, {"step": step, "fingerprint": agg_fp,
+                                            "params": dict(params), "code_version": __version__})
+    try:
+        summaries, overall = transform.compute_all(store, inputs, sinks, group, params)
+        for sink in sinks:
+            sink.finish()
+        store.finish_prefix(group)
+        results = [TaskResult(spec.sequence_id, agg_fp, spec.output_prefix, "done",
+                              summary=summary) for spec, summary in zip(tasks, summaries)]
+        status, error = "done", ""
+    except D3dfacsError as exc:
+        results, overall, status, error = [], {}, "failed", str(exc)
+    specs = {spec.sequence_id: spec for spec in tasks}
+    rows = _derived_rows(transform, specs, results)
+    aggregate_row = pd.DataFrame([{
+        "sequence_id": AGGREGATE_ID, "step": step, "array_path": agg_prefix,
+        "fingerprint": agg_fp,
+        "input_fingerprints": [f"{k}:{v}" for k, v in sorted(aggregate_inputs.items())],
+        "params_json": json.dumps(dict(params), sort_keys=True), "code_version": __version__,
+        "created_at": pd.Timestamp.now(tz="UTC"), "status": status, "error": error,
+        "summary_json": json.dumps(overall, sort_keys=True, default=str)}])
+    store.replace_derived(pd.concat([rows, aggregate_row], ignore_index=True),
+                          message=f"{step}: {len(results)} sequence(s), aggregate")
+    for result in results:
+        _record(report, result)
+    if status == "failed":
+        report.failed[AGGREGATE_ID] = error
+    report.seconds = time.perf_counter() - started
+    return report
 
 
 def _progress_bar(total: int, label: str, enabled: bool):

@@ -1,0 +1,93 @@
+"""Step 5, ``procrustes``: generalised Procrustes analysis over every
+registered frame of the selection, removing head pose (rigid by default,
+similarity optional). Per sequence it stores the aligned meshes, the pose
+removed from each frame and the RMS residual in mm before and after; for the
+selection, the Procrustes mean shape."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..procrustes import generalised_procrustes, remove_pose
+from .base import AggregateTransform, OutputSpec, Param
+from .register_global import METHODS
+from .sample_meshes import meshes_step
+
+
+def procrustes_step(method: str) -> str:
+    return f"procrustes_{method}"
+
+
+def _concatenated_blocks(arrays, block_size: int = 256):
+    """A callable giving a fresh iterator over the frames of several arrays."""
+    def blocks():
+        for array in arrays:
+            for start in range(0, array.shape[0], block_size):
+                yield np.asarray(array[start:start + block_size], np.float64)
+    return blocks
+
+
+class Procrustes(AggregateTransform):
+    def step_name(self, params):
+        return procrustes_step(params["method"])
+
+    def input_steps(self, params):
+        return (meshes_step(params["method"]),)
+
+    def compute_all(self, store, inputs, outputs, group, params):
+        step = meshes_step(params["method"])
+        meshes = [i.array(step, "vertices_mm") for i in inputs]
+        gpa = generalised_procrustes(_concatenated_blocks(meshes), scaling=params["scaling"],
+                                     max_iter=params["max_iter"])
+        summaries, start = [], 0
+        for source, sink, array in zip(inputs, outputs, meshes):
+            n = array.shape[0]
+            poses = gpa.poses[start:start + n]
+            aligned = sink.create("vertices_mm", array.shape)
+            for i in range(n):
+                aligned[i] = remove_pose(np.asarray(array[i], np.float64)[None], poses[i:i + 1])[0]
+            sink.create("pose", poses.shape)[...] = poses
+            before, after = gpa.rms_before_mm[start:start + n], gpa.rms_after_mm[start:start + n]
+            sink.create("rms_before_mm", before.shape)[...] = before
+            sink.create("rms_after_mm", after.shape)[...] = after
+            for name in ("faces", "uv_grid", "colours", "neutral_index"):
+                values = source.array(step, name)[...]
+                sink.create(name, values.shape)[...] = values
+            summaries.append({"n_frames": int(n), "rms_before_mm": float(np.mean(before)),
+                              "rms_after_mm": float(np.mean(after))})
+            start += n
+        group.create_array("mean_mm", data=gpa.mean_mm.astype(np.float32),
+                           dimension_names=("vertex", "xyz"), chunks=gpa.mean_mm.shape)
+        overall = {"n_frames": int(start), "n_iterations": int(gpa.n_iterations),
+                   "converged": bool(gpa.converged),
+                   "rms_before_mm": float(np.mean(gpa.rms_before_mm)),
+                   "rms_after_mm": float(np.mean(gpa.rms_after_mm))}
+        return summaries, overall
+
+
+def _frames(shape, params):
+    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
+
+
+def _whole(shape, params):
+    return {"chunks": tuple(shape)}
+
+
+TRANSFORM = Procrustes(
+    name="procrustes", version="1",
+    description="Remove head pose from the registered meshes by generalised Procrustes analysis.",
+    params=(
+        Param("method", str, "aam_tps", choices=METHODS, help="whose registered meshes"),
+        Param("scaling", bool, False, help="similarity (with scale) instead of rigid"),
+        Param("max_iter", int, 20, minimum=1, maximum=200),
+    ),
+    writes=(
+        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", _frames),
+        OutputSpec("pose", "float64", ("frame", "row", "col"), "mm (translation)", _whole),
+        OutputSpec("rms_before_mm", "float64", ("frame",), "mm", _whole),
+        OutputSpec("rms_after_mm", "float64", ("frame",), "mm", _whole),
+        OutputSpec("faces", "int32", ("face", "corner"), "", _whole),
+        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", _whole),
+        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", _frames),
+        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+    ),
+    extra={"order": 8, "step_prefix": "procrustes_"})

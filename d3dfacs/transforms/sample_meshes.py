@@ -1,0 +1,137 @@
+"""Step 4, ``sample_meshes``: registered meshes of one topology.
+
+The registered, global UV space is sampled on a regular grid. The grid's
+points are the template's pixels every ``step_px`` inside the template's
+neutral-frame coverage, eroded by ``margin_px``; this fixes one vertex set
+and one face set F for every frame of every sequence. The per-frame fill
+rule: where a frame's registered surface does not cover a vertex (a hole
+or the edge of the scan), the vertex takes the 3D position and colour of the
+nearest covered pixel of that frame (Euclidean distance in UV space), and
+``filled`` marks it.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import ParameterError
+from ..raster import px_to_uv
+from .base import OutputSpec, Param, Transform
+from .register_global import METHODS, default_template, global_step
+
+
+def meshes_step(method: str) -> str:
+    return f"meshes_{method}"
+
+
+def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
+    """Vertices on a regular grid inside a mask, and their quad-split faces.
+
+    Returns
+    -------
+    grid_px : (n, 2) int32
+        ``(x, y)`` pixel of each vertex.
+    faces : (f, 3) int32
+        Two triangles per grid cell whose four corners are all vertices,
+        counter-clockwise in the image (x right, y down) seen from the camera.
+    """
+    mask = ndimage.binary_erosion(template_mask, iterations=margin_px) if margin_px else template_mask
+    rows, cols = mask.shape
+    ys = np.arange(0, rows, step_px)
+    xs = np.arange(0, cols, step_px)
+    keep = mask[np.ix_(ys, xs)]
+    index = np.full(keep.shape, -1, np.int64)
+    index[keep] = np.arange(int(keep.sum()))
+    gy, gx = np.nonzero(keep)
+    grid_px = np.stack([xs[gx], ys[gy]], axis=1).astype(np.int32)
+    a, b = index[:-1, :-1], index[:-1, 1:]
+    c, d = index[1:, :-1], index[1:, 1:]
+    full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    faces = np.concatenate([np.stack([a[full], c[full], b[full]], 1),
+                            np.stack([b[full], c[full], d[full]], 1)]).astype(np.int32)
+    return grid_px, faces
+
+
+def nearest_fill_indices(mask: np.ndarray) -> np.ndarray:
+    """For every pixel, the (row, col) of the nearest pixel where ``mask`` is set."""
+    if not mask.any():
+        raise ParameterError("a frame has no registered surface at all")
+    return ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+
+
+class SampleMeshes(Transform):
+    def step_name(self, params):
+        return meshes_step(params["method"])
+
+    def input_steps(self, params):
+        return (global_step(params["method"]),)
+
+    def extra_inputs(self, store, sequence, params, derived):
+        template = params["template"] or default_template(store.table("sequences"))
+        key = (template, global_step(params["method"]))
+        if key not in derived.index or derived.loc[key, "status"] != "done":
+            raise ParameterError(f"template {template!r} has no {key[1]!r} output")
+        return {"template": (str(derived.loc[key, "array_path"]),
+                             str(derived.loc[key, "fingerprint"]))}
+
+    def compute(self, inputs, outputs, params):
+        store = inputs._store
+        template = inputs.spec.input_prefixes["template"]
+        t_neutral = int(store.open_array(f"{template}/neutral_index")[0])
+        template_mask = store.open_array(f"{template}/mask")[t_neutral]
+        grid_px, faces = grid_topology(template_mask, params["step_px"], params["margin_px"])
+        if len(grid_px) < 3:
+            raise ParameterError(f"step_px={params['step_px']} leaves {len(grid_px)} vertices")
+        step = global_step(params["method"])
+        image3d = inputs.array(step, "image3d")
+        texture = inputs.array(step, "texture")
+        mask = inputs.array(step, "mask")
+        n, rows, cols = mask.shape
+        gx, gy = grid_px[:, 0], grid_px[:, 1]
+        vertices = outputs.create("vertices_mm", (n, len(grid_px), 3))
+        colours = outputs.create("colours", (n, len(grid_px), 3))
+        filled = np.zeros((n, len(grid_px)), bool)
+        for i in range(n):
+            frame_mask = mask[i]
+            near_y, near_x = nearest_fill_indices(frame_mask)
+            sy, sx = near_y[gy, gx], near_x[gy, gx]
+            filled[i] = ~frame_mask[gy, gx]
+            vertices[i] = image3d[i][sy, sx]
+            colours[i] = texture[i][sy, sx]
+        outputs.create("filled", filled.shape)[...] = filled
+        outputs.create("faces", faces.shape)[...] = faces
+        outputs.create("grid_px", grid_px.shape)[...] = grid_px
+        outputs.create("uv_grid", grid_px.shape)[...] = px_to_uv(grid_px, (rows, cols))
+        outputs.create("neutral_index", (1,))[...] = inputs.array(step, "neutral_index")[...]
+        return {"n_frames": int(n), "n_vertices": int(len(grid_px)), "n_faces": int(len(faces)),
+                "filled_fraction": float(filled.mean())}
+
+
+def _frames(shape, params):
+    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
+
+
+def _whole(shape, params):
+    return {"chunks": tuple(shape)}
+
+
+TRANSFORM = SampleMeshes(
+    name="sample_meshes", version="1",
+    description="Sample the globally registered UV space into meshes of one topology (mm).",
+    params=(
+        Param("method", str, "aam_tps", choices=METHODS, help="whose registration to sample"),
+        Param("step_px", int, 2, minimum=1, maximum=64, help="grid spacing in template pixels"),
+        Param("margin_px", int, 2, minimum=0, maximum=64,
+              help="erode the template's coverage by this much first"),
+        Param("template", str, "", help="template sequence id (as register_global's)"),
+    ),
+    writes=(
+        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", _frames),
+        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", _frames),
+        OutputSpec("filled", "bool", ("frame", "vertex"), "", _whole),
+        OutputSpec("faces", "int32", ("face", "corner"), "", _whole),
+        OutputSpec("grid_px", "int32", ("vertex", "xy"), "px", _whole),
+        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", _whole),
+        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+    ),
+    extra={"order": 7, "step_prefix": "meshes_"})
