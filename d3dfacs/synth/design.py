@@ -147,7 +147,7 @@ def _assign(counts) -> dict[str, list[tuple[int, ...]]]:
 
 def _folder(combo: tuple[int, ...], subject: str) -> str:
     bare = "+".join(map(str, combo))
-    for name in UNSORTED_FOLDERS:
+    for name in UNSORTED_FOLDERS + TABLE2_COMBOS:
         if _key(name) == combo:
             return name
     from .writer import stable_key
