@@ -6,6 +6,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
+#: The paper's six steps, with every Step 2 method, in order.
+PIPELINE = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global",
+            "sample_meshes", "procrustes", "build_model")
+
+
 @dataclass
 class DemoResult:
     raw_dir: Path
@@ -52,7 +57,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
                                       result.store_url, with_groundtruth=True,
                                       workers=workers, progress=progress)
     store = Store.open(result.store_url, mode="r+")
-    for step in ("rasterise",):
+    for step in PIPELINE:
         report = _timed(result, step, run, store, step, workers=workers, progress=progress)
         print(report.summary_line())
         result.reports[step] = report

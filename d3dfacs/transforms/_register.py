@@ -16,12 +16,14 @@ arrays, so they can be compared on equal terms:
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ..errors import ParameterError
 from ..image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
-from ..registration.warp import resample
+from ..registration.warp import count_folds, resample
 from .base import RAW_STEP, OutputSpec, Param
 
 RASTERISE_STEP = "rasterise"
@@ -123,6 +125,11 @@ def write_registration(inputs, outputs, result, textures, image3d, masks) -> dic
     frames resampled by it; returns the summary figures."""
     n = len(textures)
     write_resampled(outputs, result.warps, textures, image3d, masks)
+    # Folds count inside the neutral frame's face only: outside it a warp is
+    # extrapolated and no pixel of it is ever used.
+    face = masks[result.neutral_index]
+    folds = np.array([count_folds(w, mask=face) for w in result.warps], np.int32)
+    result = dataclasses.replace(result, folds=folds)
     landmarks = (result.landmarks if result.landmarks is not None
                  else np.full((n, 47, 2), np.nan, np.float32))
     errors = landmark_error_px(inputs, result.landmarks)

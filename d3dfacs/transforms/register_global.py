@@ -67,7 +67,9 @@ class RegisterGlobal(Transform):
         write_resampled(outputs, warps, textures, image3d, masks)
         outputs.create("template_warp", template_warp.shape)[...] = template_warp
         outputs.create("neutral_index", (1,))[...] = inputs.array(method, "neutral_index")[...]
-        folds = np.array([count_folds(w) for w in warps], np.int32)
+        template_mask = store.open_array(f"{inputs.spec.input_prefixes['template']}/mask")[
+            int(store.open_array(f"{inputs.spec.input_prefixes['template']}/neutral_index")[0])]
+        folds = np.array([count_folds(w, mask=template_mask) for w in warps], np.int32)
         outputs.create("folds", folds.shape)[...] = folds
         return {"n_frames": int(len(warps)), "folds": int(folds.sum()),
                 "template_folds": int(count_folds(template_warp))}
