@@ -92,11 +92,12 @@ def sample_parameters(rng: np.random.Generator, n_vertices: int, *, jitter: floa
 def _pod_faces(points: np.ndarray, spacing: float) -> np.ndarray:
     tri = Delaunay(points).simplices.astype(np.int64)
     p = points[tri]
-    edge = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
+    d = p - p[:, [1, 2, 0]]
+    edge2 = (d * d).sum(axis=2).max(axis=1)
     area = 0.5 * ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
                   - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0]))
     # hull slivers along the domain boundary and collinear seam triples
-    keep = (edge < 2.6 * spacing) & (np.abs(area) > 0.02 * spacing ** 2)
+    keep = (edge2 < (2.6 * spacing) ** 2) & (np.abs(area) > 0.02 * spacing ** 2)
     tri, area = tri[keep], area[keep]
     flip = area < 0              # counter-clockwise in (a, h) = outward normals
     tri[flip] = tri[flip][:, [0, 2, 1]]
@@ -133,8 +134,10 @@ def punch_holes(rng: np.random.Generator, params: np.ndarray, faces_v: np.ndarra
     centroid = params[faces_v].mean(axis=1)
     centres = rng.uniform([-100.0, -100.0], [100.0, 80.0], size=(n_holes, 2))
     radii = rng.uniform(*radius_mm, size=n_holes)
-    dist = np.linalg.norm(centroid[:, None, :] - centres[None], axis=2)
-    keep = ~(dist < radii).any(axis=1)
+    keep = np.ones(len(faces_v), dtype=bool)
+    for centre, radius in zip(centres, radii):
+        offset = centroid - centre
+        keep &= np.einsum("ij,ij->i", offset, offset) >= radius ** 2
     return faces_v[keep], faces_vt[keep]
 
 
@@ -167,7 +170,7 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     normals = np.stack([np.bincount(faces.ravel(), np.repeat(fn[:, k], 3), minlength=len(points))
                         for k in range(3)], axis=1)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     return normals / np.maximum(length, 1e-12)
 
 

@@ -360,11 +360,17 @@ def render_texture(shape: FaceShape, albedo: Albedo, uvs: np.ndarray, faces_vt: 
         _draw_irises(shape, pa[eye_rows], ph[eye_rows], sub, gaze_mm)
         colour[eye_rows] = sub
     n = per_pixel[..., 2:5]
-    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
-    diffuse = np.clip(n @ np.asarray(light_dir, np.float32), 0.0, None)
-    shade = (0.35 + 0.75 * diffuse) * np.float32(gain)
-    out = colour * shade[..., None] * 255.0
+    length = np.sqrt(np.einsum("...k,...k->...", n, n))
+    diffuse = np.clip(n @ np.asarray(light_dir, np.float32), 0.0, None) / np.maximum(length, 1e-6)
+    # interpolated normals are zero outside the mesh, so uncovered pixels go black here
+    shade = (0.35 + 0.75 * diffuse) * (np.float32(gain * 255.0) * covered)
+    out = colour * shade[..., None]
     if rng is not None and noise_level > 0:
-        out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise_level)
-    out[~covered] = 0.0
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        # uniform noise of the same standard deviation: 5x cheaper than Gaussian
+        noise = rng.random(out.shape, dtype=np.float32)
+        noise -= np.float32(0.5)
+        noise *= np.float32(noise_level * np.sqrt(12.0))
+        noise *= covered[..., None]
+        out += noise
+    out += np.float32(0.5)
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
