@@ -20,7 +20,6 @@ import dataclasses
 
 import numpy as np
 
-from ..errors import ParameterError
 from ..image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
 from ..registration.warp import count_folds, resample
@@ -79,12 +78,13 @@ def annotated_frames(inputs) -> dict[int, np.ndarray]:
             if int(f) in position}
 
 
-def first_annotation(inputs) -> tuple[int, np.ndarray]:
-    """The earliest annotated frame: where the paper initialises tracking."""
+def first_annotation(inputs) -> tuple[int, np.ndarray | None]:
+    """The earliest annotated frame, where the paper initialises the tracked
+    points; ``(0, None)`` when the sequence has no annotations (the flow
+    methods then register without landmarks)."""
     annotated = annotated_frames(inputs)
     if not annotated:
-        raise ParameterError(f"{inputs.sequence['sequence_id']}: no landmark annotations "
-                             "to initialise the tracked points")
+        return 0, None
     index = min(annotated)
     return index, annotated[index]
 

@@ -1,0 +1,63 @@
+"""Store-level operations on built models (the CLI's ``resynthesise``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .errors import ParameterError
+from .model import resynthesis_report, resynthesise
+
+
+def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.ndarray, str]:
+    """``b_X(t)`` of a sequence under a model, and the model's aligned-mesh step."""
+    from .transforms.build_model import model_step
+    derived = store.table("derived")
+    row = derived[(derived["sequence_id"] == sequence_id)
+                  & (derived["step"] == model_step(model_name)) & (derived["status"] == "done")]
+    if row.empty:
+        raise ParameterError(f"{sequence_id} has no parameters under model {model_name!r}")
+    import json
+    method = json.loads(row.iloc[0]["params_json"])["method"]
+    return store.open_array(f"{row.iloc[0]['array_path']}/b_shape")[...], f"procrustes_{method}"
+
+
+def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
+                          n_components: int | None = None, fmt: str = "obj"
+                          ) -> tuple[list[Path], pd.DataFrame]:
+    """Write a sequence re-synthesised from its parameters (eq. 3).
+
+    Returns
+    -------
+    (paths written, report)
+        The report (see :func:`d3dfacs.model.resynthesis_report`) compares
+        the re-synthesis with the sequence's aligned registered meshes: error
+        in mm and storage ratio against the number of components.
+    """
+    from .io.obj import write_obj
+    from .io.ply import write_ply
+    from .transforms.build_model import open_model
+    model = open_model(store, model_name)
+    b_t, aligned_step = sequence_parameters(store, model_name, sequence_id)
+    if n_components is not None:
+        model = model.truncate(n_components)
+        b_t = b_t[:, :n_components]
+    meshes = resynthesise(model, b_t)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = store.table("frames")
+    frames = frames[frames["sequence_id"] == sequence_id].sort_values("frame_index")["frame"]
+    stem = sequence_id.split("/", 1)[1]
+    written = []
+    for frame, mesh in zip(frames, meshes):
+        path = out / f"{stem}_{int(frame):03d}.{fmt}"
+        if fmt == "obj":
+            write_obj(path, mesh, model.uv_grid, model.faces)
+        else:
+            write_ply(path, mesh, model.faces)
+        written.append(path)
+    derived = store.table("derived")
+    row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)]
+    aligned = store.open_array(f"{row.iloc[0]['array_path']}/vertices_mm")[...]
+    return written, resynthesis_report(open_model(store, model_name), aligned)
