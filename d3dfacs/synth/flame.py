@@ -105,6 +105,8 @@ def write_flame_sequence(root: Path, shape, seed: int, subject: str, folder: str
             _write_npz(gt_dir / f"{stem}.npz", {
                 "canonical_mm": canonical,
                 "canonical_param": params.astype(np.float32),
+                # no UV maps in this layout: the key exists so readers see one schema
+                "landmarks_px": np.full((len(lm_params), 2), np.nan, dtype=np.float32),
                 "landmarks_mm": posed_surface(shape, lm_params, weights, laterality,
                                               pose).astype(np.float32),
                 "head_pose": pose,
