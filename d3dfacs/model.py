@@ -33,7 +33,7 @@ import pandas as pd
 from . import __version__
 from .errors import ParameterError, SchemaError, StoreError
 from .facs import as_combo
-from .pca import PCAResult, iter_blocks, streaming_pca
+from .pca import PCAResult, streaming_pca
 
 __all__ = ["LinearModel", "MorphableModel", "AUBasis", "build_model", "save_model",
            "load_model", "list_models", "parameterise_sequence", "resynthesise",

@@ -1,4 +1,6 @@
 """The morphable model on generated sequences with a planted AU basis."""
+import dataclasses
+
 import cv2
 import numpy as np
 import pandas as pd
@@ -7,7 +9,7 @@ import trimesh
 import zarr
 
 from d3dfacs.errors import FacsParseError, ParameterError, StoreError
-from d3dfacs.model import (LinearModel, build_model, export_textured_obj, learn_au_displacements,
+from d3dfacs.model import (build_model, export_textured_obj, learn_au_displacements,
                            list_models, load_model, parameterise_sequence, resynthesis_report,
                            resynthesise, save_model)
 from d3dfacs.model_figures import plot_variance_explained, render_mesh, render_modes
@@ -193,8 +195,7 @@ def test_au_synthesis_errors(au_model, model):
 def test_save_load_round_trip_is_exact(au_model, tmp_path):
     root = zarr.open_group(tmp_path / "models.zarr", mode="w")
     save_model(au_model, root)
-    other = au_model.truncate(3, 2)
-    other = type(other)(**{**other.__dict__, "name": "small"})
+    other = dataclasses.replace(au_model.truncate(3, 2), name="small")
     save_model(other, root)
     assert list_models(root) == ["planted", "small"]
     loaded = load_model(tmp_path / "models.zarr", "planted")
