@@ -353,3 +353,25 @@ def test_paper_design_reproduces_table1():
     assert len(unsorted) >= 5
     for folder, codes in zip(design.sequence, design.codes):
         assert sorted(int(x) for x in folder.split("+")) == list(parse_facs(codes).numbers)
+
+
+def test_every_table1_code_animates_without_folding_the_uv_map():
+    from d3dfacs.synth import INTERACTIONS, SUPPORTED_CODES
+    from d3dfacs.synth.face import in_domain
+    from d3dfacs.synth.scan import cylinder_uv, posed_surface
+    assert set(SUPPORTED_CODES) == {int(c) for c in _table1().index}
+    shape = make_subject("Joe", 0)
+    a, h = np.meshgrid(np.arange(-128, 128, 1.0), np.arange(-120, 100, 1.0))
+    grid = np.stack([a, h], -1)
+    inside = in_domain(grid[:-1, :-1])
+    neutral = posed_surface(shape, grid.reshape(-1, 2), {}, {}, np.eye(4))
+    cases = [{c: 1.0} for c in SUPPORTED_CODES] + [{i: 1.0, j: 1.0} for i, j in INTERACTIONS]
+    for weights in cases:
+        points = posed_surface(shape, grid.reshape(-1, 2), weights, {}, np.eye(4))
+        uv = cylinder_uv(shape, points).reshape(grid.shape)
+        du, dv = uv[:-1, 1:] - uv[:-1, :-1], uv[1:, :-1] - uv[:-1, :-1]
+        jacobian = du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]
+        assert (jacobian[inside] > 0).all(), weights
+        moved = np.linalg.norm(points - neutral, axis=1).max()
+        if weights.keys() - {61, 62}:                  # 61/62 move only the irises
+            assert 1.0 < moved < 25.0, (weights, moved)

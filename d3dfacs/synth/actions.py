@@ -44,7 +44,8 @@ def _stack(dx, dy, dz):
 
 
 def _side(a):
-    return np.sign(a) + (a == 0)
+    # a smooth sign: lateral fields must not tear the midline apart
+    return np.tanh(a / 5.0)
 
 
 def _jaw_mask(s: FaceShape, a, h):
