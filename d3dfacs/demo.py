@@ -52,7 +52,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     result = DemoResult(out_dir / "raw", str(out_dir / "store"))
     if not (result.raw_dir / "facs_coding.csv").exists():
         _timed(result, f"synth ({preset})", generate_corpus, result.raw_dir, preset=preset,
-               seed=seed, progress=progress, **synth_overrides)
+               seed=seed, progress=progress, workers=workers, **synth_overrides)
     result.reports["ingest"] = _timed(result, "ingest", ingest, result.raw_dir,
                                       result.store_url, with_groundtruth=True,
                                       workers=workers, progress=progress)

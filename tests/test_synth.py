@@ -262,7 +262,7 @@ def test_generation_is_byte_identical(tmp_path):
     options = dict(preset="tiny", seed=3, subjects=["Eva"], sequences=["16+10+25", "1"],
                    n_frames=3, progress=False)
     generate_corpus(tmp_path / "a", **options)
-    generate_corpus(tmp_path / "b", **options)
+    generate_corpus(tmp_path / "b", **options, workers=2)   # processes write the same bytes
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert len(a) > 15 and a == b
     generate_corpus(tmp_path / "c", **{**options, "seed": 4})

@@ -40,6 +40,8 @@ def configure(parser) -> None:
                         help="raw OBJ+BMP (default) or the FLAME-registered PLY layout")
     parser.add_argument("--no-groundtruth", action="store_true",
                         help="do not write groundtruth/")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes writing sequences in parallel (default 2; same files)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -51,7 +53,7 @@ def run(args) -> int:
         args.out, preset=args.preset, seed=args.seed, subjects=subjects,
         sequences=args.max_sequences, n_frames=args.frames, n_vertices=args.vertices,
         resolution=args.resolution, progress=not args.quiet,
-        with_groundtruth=not args.no_groundtruth, format=args.format)
+        with_groundtruth=not args.no_groundtruth, format=args.format, workers=args.workers)
     print(f"wrote {manifest.root} ({args.preset}, seed {args.seed}, {args.format})")
     print(manifest.summary().to_string(index=False))
     return 0

@@ -114,5 +114,6 @@ def write_flame_sequence(root: Path, shape, seed: int, subject: str, folder: str
                 "au_activation": np.array([weights[int(c)] for c in codes], dtype=np.float32),
                 "frame": np.int32(number),
             })
-        bar.update(1)
+        if bar is not None:
+            bar.update(1)
     return float(FLAME_N_VERTICES)

@@ -1,6 +1,8 @@
 """Write a whole synthetic corpus in the D3DFACS layout (see ``schemas/raw_corpus.md``)."""
 from __future__ import annotations
 
+import functools
+
 import json
 import os
 import re
@@ -242,7 +244,8 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
                     sequences: "int | Sequence[str] | None" = None,
                     n_frames: int | None = None, n_vertices: int | None = None,
                     resolution: tuple[int, int] | None = None, progress: bool = True,
-                    with_groundtruth: bool = True, format: str = "obj") -> CorpusManifest:
+                    with_groundtruth: bool = True, format: str = "obj",
+                    workers: int = 1) -> CorpusManifest:
     """Write a synthetic D3DFACS-format corpus.
 
     Parameters
@@ -274,6 +277,9 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
         activations).
     format : {"obj", "flame-ply"}
         Raw 3dMD-style OBJ+BMP, or the FLAME-registered PLY release layout.
+    workers : int
+        Processes writing sequences in parallel (the files are the same
+        whatever the number).
 
     Returns
     -------
@@ -293,18 +299,12 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
     total = sum(len(p.frames) for _, _, _, p, _ in jobs)
     from tqdm.auto import tqdm
     bar = tqdm(total=total, desc=f"synth {spec.name}", unit="frame", disable=not progress)
+    tasks = [(str(root), seed, s, f, plan_s, laterality, n_vert, res, with_groundtruth, format)
+             for s, f, _, plan_s, laterality in jobs]
     rows = []
-    shapes = {}
     try:
-        for subject, folder, peak_codes, plan_s, laterality in jobs:
-            shape = shapes.setdefault(subject, make_subject(subject, seed))
-            if format == "obj":
-                mean_v = _write_obj_sequence(root, shape, seed, subject, folder, plan_s, laterality,
-                                             n_vert, res, with_groundtruth, bar)
-            else:
-                from .flame import write_flame_sequence
-                mean_v = write_flame_sequence(root, shape, seed, subject, folder, plan_s,
-                                              laterality, with_groundtruth, bar)
+        for (subject, folder, peak_codes, plan_s, _), mean_v in zip(
+                jobs, _run_sequences(tasks, workers, bar)):
             rows.append({"subject": subject, "sequence": folder, "codes": peak_codes,
                          "first_frame": int(plan_s.frames[0]), "last_frame": int(plan_s.frames[-1]),
                          "n_frames": len(plan_s.frames), "peak_frame": plan_s.peak_frame,
@@ -326,6 +326,40 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
                                         n_frames=n_frames, n_vertices=n_vertices,
                                         resolution=None if resolution is None else list(res)))
     return CorpusManifest(root, spec.name, seed, format, res, table)
+
+
+@functools.lru_cache(maxsize=16)
+def _subject(name: str, seed: int):
+    return make_subject(name, seed)
+
+
+def _sequence_task(task) -> float:
+    """Write one sequence (in a worker process or this one); its mean vertex count."""
+    root, seed, subject, folder, plan_s, laterality, n_vert, res, with_gt, format = task
+    shape = _subject(subject, seed)
+    if format == "obj":
+        return _write_obj_sequence(Path(root), shape, seed, subject, folder, plan_s, laterality,
+                                   n_vert, res, with_gt, None)
+    from .flame import write_flame_sequence
+    return write_flame_sequence(Path(root), shape, seed, subject, folder, plan_s, laterality,
+                                with_gt, None)
+
+
+def _run_sequences(tasks, workers: int, bar):
+    """Mean vertex counts in task order; sequences are independent (each seeds
+    its own generator), so processes give byte-identical files."""
+    if workers <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield _sequence_task(task)
+            bar.update(len(task[4].frames))
+        return
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_sequence_task, task) for task in tasks]
+        for task, future in zip(tasks, futures):
+            yield future.result()
+            bar.update(len(task[4].frames))
 
 
 def frame_stem(folder: str, frame_number: int) -> str:
@@ -365,7 +399,8 @@ def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: Sequence
             sigma = ANNOTATOR_NOISE_PX * resolution[1] / 1280.0
             write_pts(ann_dir / f"{stem}.pts",
                       frame.landmarks_px + noise_rng.normal(0.0, sigma, frame.landmarks_px.shape))
-        bar.update(1)
+        if bar is not None:
+            bar.update(1)
     return float(np.mean(n_vertices_written))
 
 
