@@ -33,3 +33,39 @@ def tiny_corpus_factory(tmp_path_factory):
 def tiny_corpus(tiny_corpus_factory):
     """Path of the tiny preset corpus (seed 0): 2 subjects x 3 sequences x 10 frames."""
     return tiny_corpus_factory()
+
+
+#: The reduced "small" corpus the pipeline tests share: 2 subjects, 4
+#: sequences each (three of the paper's Table 2 and a lone jaw drop), 14
+#: frames, 256x320 maps, ~4K vertices. Small enough for CI, large enough for
+#: registration, modelling and AU synthesis to be real problems.
+PIPELINE_CORPUS = dict(preset="small", seed=0, subjects=2,
+                       sequences=["26", "12+10", "1+4+15", "9+10+25"],
+                       n_frames=14, resolution=(256, 320), n_vertices=4000)
+PIPELINE_STEPS = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global",
+                  "sample_meshes", "procrustes", "build_model")
+
+
+@pytest.fixture(scope="session")
+def pipeline_corpus(tmp_path_factory):
+    """Path of the reduced small corpus (with ground truth)."""
+    from d3dfacs.synth import generate_corpus
+    root = tmp_path_factory.mktemp("pipeline_corpus")
+    generate_corpus(root, progress=False, workers=2, **PIPELINE_CORPUS)
+    return root
+
+
+@pytest.fixture(scope="session")
+def pipeline_store(pipeline_corpus, tmp_path_factory):
+    """A store of :data:`PIPELINE_CORPUS` with every pipeline step run (with
+    default parameters). Tests must not modify it: copy it first."""
+    from d3dfacs.ingest import ingest
+    from d3dfacs.store import Store
+    from d3dfacs.transforms import run
+    url = tmp_path_factory.mktemp("pipeline_store") / "store"
+    ingest(pipeline_corpus, url, with_groundtruth=True, workers=2, progress=False)
+    store = Store.open(url, mode="r+")
+    for step in PIPELINE_STEPS:
+        report = run(store, step, workers=2, progress=False)
+        assert not report.failed, (step, report.failed)
+    return Store.open(url)
