@@ -15,6 +15,15 @@ landmarks``             (stored by ``ingest --with-groundtruth``)
 ``textures``            ``<array_prefix>/texture``                  (v, u, 3) uint8
 ======================  ==========================================  =========
 
+Any vector source may end in ``@neutral``: each row then becomes its
+frame's *change from the sequence's first frame* (the corpus's sequences
+start at a neutral face, so this is the expression without the identity).
+3D point arrays (``(..., n, 3)``) are first aligned rigidly (Umeyama, no
+scale) onto that first frame, which also removes head motion; 2D points
+are centred on their centroid; model parameters are simply differenced.
+Only the sequence's own (unlabelled) first frame is used, so a test
+sequence needs nothing from training.
+
 The first three are *vector* sources: each frame becomes one flattened
 float32 row of ``features.npy``. Meshes and textures are too large to copy
 (a full corpus of textures is ~180 GB), so they are *reference* sources:
@@ -53,9 +62,11 @@ class FeatureSource:
 
     kind: str
     name: str = ""
+    relative: bool = False
 
     def __str__(self) -> str:
-        return f"{self.kind}:{self.name}" if self.name else self.kind
+        text = f"{self.kind}:{self.name}" if self.name else self.kind
+        return text + ("@neutral" if self.relative else "")
 
     @property
     def is_reference(self) -> bool:
@@ -83,7 +94,10 @@ def parse_feature_source(text: "str | FeatureSource") -> FeatureSource:
     """
     if isinstance(text, FeatureSource):
         return text
-    kind, sep, name = str(text).strip().partition(":")
+    body, at, modifier = str(text).strip().partition("@")
+    if at and modifier != "neutral":
+        raise ParameterError(f"--features {text!r}: the only modifier is '@neutral'")
+    kind, sep, name = body.partition(":")
     if kind not in KINDS:
         raise ParameterError(f"--features {text!r}: unknown source {kind!r}; use "
                              "landmarks:<step>, model:<name>, meshes:<step>, textures "
@@ -95,7 +109,10 @@ def parse_feature_source(text: "str | FeatureSource") -> FeatureSource:
                              f"after ':' (e.g. {kind}:{'default' if kind == 'model' else 'lk_tps'})")
     if not needs_name and sep:
         raise ParameterError(f"--features {text!r}: {kind} takes no ':<name>'")
-    return FeatureSource(kind, name)
+    if at and kind not in VECTOR_KINDS:
+        raise ParameterError(f"--features {text!r}: '@neutral' applies to landmarks, model "
+                             "and groundtruth-landmarks sources")
+    return FeatureSource(kind, name, relative=bool(at))
 
 
 def _derived_paths(store, step: str, sequence_ids) -> dict[str, str]:
@@ -206,8 +223,41 @@ def iter_vector_blocks(store, source: FeatureSource, labels: pd.DataFrame
         parts = []
         for path in paths[sequence_id]:
             array = _open(store, path, counts[sequence_id], sequence_id)
-            parts.append(_take(array, frame_index).reshape(len(rows), -1).astype(np.float32))
+            block = _take(array, frame_index)
+            if source.relative:
+                block = relative_to_first(block, np.asarray(array[0:1])[0])
+            parts.append(block.reshape(len(rows), -1).astype(np.float32))
         yield rows, np.concatenate(parts, axis=1)
+
+
+def relative_to_first(rows: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Change of each row from a sequence's first frame (the ``@neutral`` rule).
+
+    Parameters
+    ----------
+    rows : (m, ...) array
+        Frames' features: ``(m, n, 3)`` points (mm), ``(m, n, 2)`` points
+        (px) or ``(m, k)`` parameters.
+    first : (...) array
+        The first frame's features.
+
+    Returns
+    -------
+    (m, ...) float64
+        3D points: rigidly aligned onto ``first`` (rotation + translation),
+        minus ``first``. 2D points: centred, minus centred ``first``.
+        Others: ``rows - first``.
+    """
+    rows = np.asarray(rows, dtype=np.float64)
+    first = np.asarray(first, dtype=np.float64)
+    if rows.ndim == 3 and rows.shape[-1] == 3:
+        from .procrustes import align_batch
+        R, t, _ = align_batch(rows, first)
+        aligned = np.einsum("fij,fnj->fni", R, rows) + t[:, None, :]
+        return aligned - first[None]
+    if rows.ndim == 3 and rows.shape[-1] == 2:
+        return (rows - rows.mean(axis=1, keepdims=True)) - (first - first.mean(axis=0))[None]
+    return rows - first[None]
 
 
 def reference_table(store, source: FeatureSource, labels: pd.DataFrame) -> pd.DataFrame:
