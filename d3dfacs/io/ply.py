@@ -311,6 +311,8 @@ def _numbers(tokens: list[str], label: str, line: int, integer: bool) -> list:
             values.append(int(token) if integer else float(token))
         except ValueError:
             raise InputError(f"bad number {token[:40]!r}", source=label, line=line) from None
+        if integer and not -2 ** 31 <= values[-1] < 2 ** 32:
+            raise InputError(f"integer {token[:40]!r} out of range", source=label, line=line)
     return values
 
 
