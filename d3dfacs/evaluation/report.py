@@ -1,0 +1,190 @@
+"""The evaluation report: headline table, CSV + Parquet tables, ``report.md``."""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from .dense import ErrorHistogram, merge_histograms
+from .sources import METHOD_LABELS
+
+HEADLINE_COLUMNS = ["method", "label", "n_sequences", "landmark_error_px_1024",
+                    "dense_mean_mm", "dense_p95_mm", "dense_max_mm", "dense_share_over_1mm",
+                    "folds_per_frame", "folds_total"]
+
+
+def headline(methods: Sequence[str], tracking_means: pd.DataFrame,
+             pooled: Mapping[tuple[str, str], ErrorHistogram],
+             dense_frames: pd.DataFrame) -> pd.DataFrame:
+    """One row per method: the report's opening table.
+
+    Parameters
+    ----------
+    methods : sequence of str
+    tracking_means : DataFrame
+        :func:`d3dfacs.evaluation.tracking.sequence_means`.
+    pooled : mapping (sequence_id, method) -> ErrorHistogram
+        Dense errors pooled over each sequence's non-neutral frames.
+    dense_frames : DataFrame
+        Per-frame dense rows (for folds).
+
+    Returns
+    -------
+    DataFrame
+        :data:`HEADLINE_COLUMNS`. ``landmark_error_px_1024`` is the mean of
+        the per-sequence Table-2 means; the dense figures pool every
+        measured pixel of every non-neutral frame of every sequence;
+        ``folds_per_frame`` is the mean over those frames.
+    """
+    rows = []
+    for method in methods:
+        means = tracking_means[tracking_means["method"] == method]
+        hist = merge_histograms(h for (s, m), h in pooled.items() if m == method)
+        summary = hist.summary()
+        frames = dense_frames[(dense_frames["method"] == method) & ~dense_frames["is_neutral"]] \
+            if len(dense_frames) else dense_frames
+        sequences = set(means["sequence_id"]) | {s for (s, m) in pooled if m == method}
+        rows.append({
+            "method": method, "label": METHOD_LABELS.get(method, method),
+            "n_sequences": len(sequences),
+            "landmark_error_px_1024": float(means["mean_error_px_1024"].mean())
+            if len(means) else np.nan,
+            "dense_mean_mm": summary["mean_mm"], "dense_p95_mm": summary["p95_mm"],
+            "dense_max_mm": summary["max_mm"], "dense_share_over_1mm": summary["share_over_1mm"],
+            "folds_per_frame": float(frames["folds"].mean()) if len(frames) else np.nan,
+            "folds_total": int(frames["folds"].sum()) if len(frames) else 0})
+    return pd.DataFrame(rows, columns=HEADLINE_COLUMNS)
+
+
+def write_table(table: pd.DataFrame, out_dir: "str | os.PathLike", name: str) -> dict[str, str]:
+    """Write ``name.csv`` and ``name.parquet``; returns their paths."""
+    out_dir = Path(out_dir)
+    paths = {"csv": str(out_dir / f"{name}.csv"), "parquet": str(out_dir / f"{name}.parquet")}
+    table.to_csv(paths["csv"], index=False)
+    table.to_parquet(paths["parquet"], index=False)
+    return paths
+
+
+def _cell(value, digits: int) -> str:
+    if isinstance(value, (bool, np.bool_)):
+        return "yes" if value else "no"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        if math.isnan(value):
+            return "-"
+        return f"{value:.{digits}f}"
+    return str(value).replace("|", "\\|")
+
+
+def markdown_table(table: pd.DataFrame, digits: int = 2,
+                   columns: Mapping[str, str] | None = None) -> str:
+    """A GitHub-flavoured Markdown table (``columns`` renames headers)."""
+    if table.empty:
+        return "(no rows)\n"
+    names = [(columns or {}).get(c, c) for c in table.columns]
+    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
+    for row in table.itertuples(index=False):
+        lines.append("| " + " | ".join(_cell(v, digits) for v in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+HEADLINE_HEADERS = {
+    "method": "method", "label": "name", "n_sequences": "sequences",
+    "landmark_error_px_1024": "landmark error (px @1024)",
+    "dense_mean_mm": "dense mean (mm)", "dense_p95_mm": "dense p95 (mm)",
+    "dense_max_mm": "dense max (mm)", "dense_share_over_1mm": "share > 1 mm",
+    "folds_per_frame": "folds (px/frame)", "folds_total": "folds (px, total)"}
+
+TABLE2_HEADERS = {
+    "combo": "AU sequence", "sequence_id": "store sequence",
+    "aam_tps_px_1024": "AAM-TPS (ours)", "lk_px_1024": "LK (ours)",
+    "lk_tps_px_1024": "LK+TPS (ours)", "aam_flow_px_1024": "AAM+flow (ours)",
+    "paper_aam_tps_px": "AAM-TPS (paper)", "paper_lk_px": "LK (paper)",
+    "lk_over_aam_tps": "LK/AAM (ours)", "paper_lk_over_aam_tps": "LK/AAM (paper)"}
+
+
+def render_report(*, context: Mapping, headline_table: pd.DataFrame, table2: pd.DataFrame,
+                  tracking_means: pd.DataFrame, dense_sequences: pd.DataFrame,
+                  model_curves: pd.DataFrame | None, model_info: Mapping | None,
+                  missing: pd.DataFrame, figures: Mapping[str, str],
+                  files: Sequence[str]) -> str:
+    """The text of ``report.md``.
+
+    Parameters
+    ----------
+    context : mapping
+        ``store``, ``created``, ``methods``, ``n_sequences``, ``resolution``
+        ((rows, cols)), ``scale`` (px factor to 1024 rows), ``where``,
+        ``skipped`` (sequences without ground truth), ``frame_step``.
+    figures : mapping name -> file name (relative to the report)
+    files : file names of the tables
+    """
+    def link(name):
+        return f"![{name}]({figures[name]})" if name in figures else "(not drawn)"
+
+    rows, cols = context["resolution"]
+    out = [
+        "# d3dfacs evaluation report\n",
+        f"Store `{context['store']}`, {context['n_sequences']} sequence(s)"
+        f"{' selected by ' + repr(context['where']) if context.get('where') else ''}, "
+        f"methods {', '.join(context['methods'])}; UV maps {rows}x{cols}. "
+        f"Created {context['created']}. Definitions of every measure and file: "
+        "`schemas/evaluation.md`.\n",
+        "## Headline\n",
+        f"Landmark errors are mean Euclidean px **scaled to 1024x1280** (x {context['scale']:.3g} "
+        f"= 1024/{rows}), averaged over sequences; dense errors are mm on the ground-truth "
+        "canonical face surface, pooled over every measured pixel of every non-neutral frame; "
+        "folds are pixels of the neutral face where the warp's Jacobian determinant is <= 0.\n",
+        markdown_table(headline_table, 3, HEADLINE_HEADERS),
+    ]
+    if len(missing):
+        counts = missing.groupby("step")["sequence_id"].count()
+        out += ["\n**Missing pipeline outputs** (not evaluated; rerun with `--compute`): "
+                + ", ".join(f"{step} ({n} sequence(s))" for step, n in counts.items()) + "\n"]
+    if context.get("skipped"):
+        out += [f"\nSequences without ground truth (skipped): {', '.join(context['skipped'])}\n"]
+    out += ["\n## Table 2: landmark tracking error, ours beside the paper's\n",
+            "Mean Euclidean error (px @1024x1280) between tracked and ground-truth landmarks "
+            "over all frames of each sequence. Protocol as the paper's: a per-sequence AAM "
+            "trained on 3 annotated frames, points initialised on the first annotated frame "
+            "for both the AAM and LK. A store sequence matches a Table-2 row when its folder "
+            "has the same AU numbers.\n",
+            markdown_table(table2, 1, TABLE2_HEADERS) if len(table2)
+            else "(the store holds none of the 8 Table-2 combos)\n",
+            "\n### Every sequence\n",
+            markdown_table(tracking_means.drop(columns=["subject", "folder"]), 2),
+            "\n## Figure 3: tracking error per frame\n", link("figure3"), "\n",
+            "\n## Dense correspondence error\n",
+            "For each neutral-frame pixel p: || C_t(w_t(p)) - C_n(p) || in mm, with C the "
+            "frames' ground-truth canonical images and w_t the method's warp; measured where the "
+            "neutral frame covers p and frame t covers all four bilinear neighbours of w_t(p)"
+            + (f"; every {context['frame_step']}th frame" if context.get("frame_step", 1) > 1
+               else "") + ".\n",
+            markdown_table(dense_sequences, 3), "\n", link("dense_error_per_frame"), "\n",
+            "\n## Figure 4: peak frames registered to neutral\n",
+            "Per sequence: the registered peak texture, a UV checkerboard pulled through the "
+            "warp (shows how the warp moves pixels; folds mirror squares), the canonical "
+            "checkerboard (10 mm squares on the true face surface) the registered pixels "
+            "really show (a perfect registration reproduces the neutral's), and the dense "
+            "error heat-map.\n"]
+    out += [link(name) + "\n" for name in sorted(figures) if name.startswith("figure4")]
+    out += ["\n## Model quality\n"]
+    if model_curves is None:
+        out += [(model_info or {}).get("note", "No model evaluated.") + "\n"]
+    else:
+        info = dict(model_info or {})
+        out += [f"Model `{info.get('name')}` (method {info.get('method')}): "
+                f"{info.get('n_training_frames')} frames of {info.get('n_sequences')} sequences, "
+                f"{info.get('n_vertices')} vertices evaluated"
+                f"{' (subsampled)' if info.get('subsampled') else ''}. Held-out folds: "
+                f"{info.get('fold_kind')}-exclusive, {len(info.get('folds', []))} fold(s). "
+                "Errors are mean per-vertex Euclidean distances (mm) between "
+                "Procrustes-aligned meshes.\n",
+                markdown_table(model_curves, 3), "\n", link("model_quality"), "\n"]
+    out += ["\n## Files\n"] + [f"- `{name}`\n" for name in files]
+    return "".join(out)
