@@ -116,3 +116,19 @@ def test_commands(corpus_store, tmp_path, capsys):
     assert main(["splits", str(corpus_store), "--protocol", "kfold:4", "--out",
                  str(tmp_path / "bad"), "--min-count", "3"]) == 1
     assert "K=4 is more than the 3 subjects" in capsys.readouterr().err
+
+
+def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
+    from d3dfacs.splits import iter_batches, load_labelled
+    from d3dfacs.store import Store
+    make_splits(str(corpus_store), "kfold:3", out=tmp_path, min_count=3, features="textures")
+    X_train, train, X_test, test = load_labelled(tmp_path, fold=1)
+    assert X_train.shape == (len(train), 64, 80, 3) and X_train.dtype == np.uint8
+    store = Store.open(corpus_store)
+    prefixes = store.table("sequences").set_index("sequence_id")["array_prefix"]
+    for X, rows in ((X_train, train), (X_test, test)):
+        for i, row in enumerate(rows.itertuples()):
+            expected = store.open_array(f"{prefixes[row.sequence_id]}/texture")[row.frame_index]
+            np.testing.assert_array_equal(X[i], expected)
+    batches = [x for x, _ in iter_batches(tmp_path, fold=1, split="train", batch_size=5)]
+    np.testing.assert_array_equal(np.concatenate(batches), X_train)
