@@ -810,7 +810,8 @@ def write_splits(result: SplitResult, out, store, protocol: Protocol, rule: Fram
     """Write a :class:`SplitResult` to ``out`` and check it (see module docstring)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in FILES:
+    # Files of an earlier run here (and a baseline trained on it) would mislead.
+    for stale in FILES + ("README.md", "baseline.csv", "baseline_folds.csv", "baseline_f1.png"):
         (out / stale).unlink(missing_ok=True)
     _write_parquet(_arrow(result.splits, {"subject": pa.string(), "fold": pa.int16(),
                                           "split": pa.string()}), out / "splits.parquet")
