@@ -45,9 +45,9 @@ def _row_error(row: dict, lineno: int, label: str, seen: dict) -> tuple[dict | N
     except ValueError:
         return None, InputError(f"peak_frame {text[:40]!r} is not an integer",
                                 source=label, line=lineno)
-    if peak_frame < 0:
-        return None, InputError(f"peak_frame {peak_frame} is negative", source=label,
-                                line=lineno)
+    if not 0 <= peak_frame < 2 ** 31:
+        return None, InputError(f"peak_frame {text[:40]} is negative or too large",
+                                source=label, line=lineno)
     try:
         combo = parse_facs(row["codes"].strip(), source=label, line=lineno)
     except InputError as exc:

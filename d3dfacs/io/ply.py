@@ -258,8 +258,9 @@ def _read_binary(data: bytes, elements, offset: int, order: str, label: str):
             if is_vertex:
                 columns = _vertex_columns(element, label)
                 records = np.frombuffer(data, dtype, element.count, offset)
-                vertices = np.stack([records[f"p{c}"] for c in columns], axis=1
-                                    ).astype(np.float64)
+                vertices = np.empty((element.count, 3), dtype=np.float64)
+                for axis, column in enumerate(columns):
+                    vertices[:, axis] = records[f"p{column}"]
                 _check_vertices(vertices, label,
                                 lambda r, s=offset, w=dtype.itemsize: {"byte": s + r * w})
             elif is_face:
