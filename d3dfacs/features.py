@@ -7,11 +7,11 @@ sequence (the frame axis is the ``frame_index`` of the ``frames`` table):
 source                  array (per sequence)                        row shape
 ======================  ==========================================  =========
 ``landmarks:<step>``    ``<derived array_path>/landmarks``          (47, 2) px
-``model:<name>``        ``<derived params_<name>>/b_shape`` and     (k1 + k2,)
+``model:<name>``        ``<derived model_<name>>/b_shape`` and      (k1 + k2,)
                         ``.../b_texture``, concatenated
 ``groundtruth-          ``<array_prefix>/groundtruth/landmarks_mm`` (47, 3) mm
 landmarks``             (stored by ``ingest --with-groundtruth``)
-``meshes:<step>``       ``<derived array_path>/vertices_mm``        (vertex, 3) mm
+``meshes:<method>``     ``<derived meshes_<method>>/vertices_mm``   (vertex, 3) mm
 ``textures``            ``<array_prefix>/texture``                  (v, u, 3) uint8
 ======================  ==========================================  =========
 
@@ -77,8 +77,12 @@ class FeatureSource:
     def step(self) -> str | None:
         """The ``derived`` step holding the arrays, None for raw arrays."""
         if self.kind == "model":
-            return f"params_{self.name}"
-        if self.kind in ("landmarks", "meshes"):
+            from .transforms.build_model import model_step
+            return model_step(self.name)
+        if self.kind == "meshes":
+            from .transforms.sample_meshes import meshes_step
+            return self.name if self.name.startswith("meshes_") else meshes_step(self.name)
+        if self.kind == "landmarks":
             return self.name
         return None
 

@@ -754,7 +754,7 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
     frames : str
         ``peak``, ``apex:K``, ``all`` (``all:K``).
     features : str, optional
-        ``landmarks:<step>``, ``model:<name>``, ``meshes:<step>``,
+        ``landmarks:<step>``, ``model:<name>``, ``meshes:<method>``,
         ``textures`` or ``groundtruth-landmarks``.
     seed : int
         Seeds the holdout's subject order.

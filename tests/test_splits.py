@@ -363,16 +363,16 @@ def test_reference_features_resolve_through_the_store(tmp_path):
     rows, vertices = [], {}
     for sequence_id, n_frames in zip(store.table("sequences").sequence_id,
                                      store.table("sequences").n_frames):
-        prefix = store.new_array_prefix(sequence_id, "fake_meshes", "k")
+        prefix = store.new_array_prefix(sequence_id, "meshes_fake", "k")
         vertices[sequence_id] = rng.normal(size=(n_frames, 20, 3)).astype(np.float32)
         store.write_arrays(prefix, {"vertices_mm": (vertices[sequence_id],
                                                     ("frame", "vertex", "xyz"), {"units": "mm"})})
-        rows.append({"sequence_id": sequence_id, "step": "fake_meshes", "array_path": prefix,
+        rows.append({"sequence_id": sequence_id, "step": "meshes_fake", "array_path": prefix,
                      "fingerprint": "f", "input_fingerprints": [], "params_json": "{}",
                      "code_version": "0", "created_at": pd.Timestamp("2024-01-01", tz="UTC"),
                      "status": "done"})
-    store.replace_derived(pd.DataFrame(rows), step="fake_meshes")
-    make_splits(store, "loso", out=tmp_path / "out", aus=BASIC_AUS, features="meshes:fake_meshes")
+    store.replace_derived(pd.DataFrame(rows), step="meshes_fake")
+    make_splits(store, "loso", out=tmp_path / "out", aus=BASIC_AUS, features="meshes:fake")
     out = tmp_path / "out"
     assert not (out / "features.npy").exists()
     refs = pq.read_table(out / "features.parquet").to_pandas()

@@ -1,0 +1,159 @@
+"""Steps 4-6 as transforms on the reduced small corpus, against ground truth."""
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from d3dfacs.cli import main
+from d3dfacs.image3d import mesh_to_image3d, sample_image3d
+from d3dfacs.model import resynthesis_report
+from d3dfacs.procrustes import rotation_angle_deg
+from d3dfacs.store import Store
+from d3dfacs.transforms import run
+from d3dfacs.transforms.build_model import open_model
+
+#: Documented bound (schemas/pipeline.md): how far the true surface point of
+#: a registered aam_tps vertex wanders over a sequence, at 256x320.
+CORRESPONDENCE_MEAN_MM = 1.5
+CORRESPONDENCE_P95_MM = 4.0
+
+
+def _row(store, sequence_id, step):
+    derived = store.table("derived").set_index(["sequence_id", "step"])
+    return derived.loc[(sequence_id, step)]
+
+
+def _raw(store, sequence_id, name):
+    prefix = store.table("sequences").set_index("sequence_id").loc[sequence_id, "array_prefix"]
+    return store.open_array(f"{prefix}/{name}")
+
+
+def _canonical_image(store, sequence_id, index, shape):
+    """Frame ``index``'s ground-truth canonical surface point at every pixel."""
+    def span(name):
+        offsets = _raw(store, sequence_id, name)
+        return slice(*[int(v) for v in offsets[index:index + 2]])
+    canonical = _raw(store, sequence_id, "groundtruth/canonical_mm")[span("vertex_offsets")]
+    uvs = _raw(store, sequence_id, "uvs")[span("uv_offsets")]
+    faces = span("face_offsets")
+    image = mesh_to_image3d(canonical, uvs, _raw(store, sequence_id, "faces_v")[faces],
+                            _raw(store, sequence_id, "faces_vt")[faces], shape)
+    return image.xyz_mm, image.mask
+
+
+def _vertex_drift_mm(store, sequence_id, method):
+    """Per vertex and frame: distance of the true surface point under the
+    registered vertex from that of the neutral frame, over unfilled vertices."""
+    meshes = _row(store, sequence_id, f"meshes_{method}")["array_path"]
+    glob = _row(store, sequence_id, f"global_{method}")["array_path"]
+    grid = store.open_array(f"{meshes}/grid_px")[...]
+    filled = store.open_array(f"{meshes}/filled")[...]
+    warp = store.open_array(f"{glob}/warp")
+    shape = warp.shape[1:3]
+    points = []
+    for t in range(warp.shape[0]):
+        positions = warp[t][grid[:, 1], grid[:, 0]]
+        canonical, mask = _canonical_image(store, sequence_id, t, shape)
+        values, weight = sample_image3d(canonical, mask, positions)
+        values[(weight < 0.99) | filled[t]] = np.nan
+        points.append(values)
+    points = np.stack(points)
+    neutral = int(store.open_array(f"{meshes}/neutral_index")[0])
+    return np.linalg.norm(points - points[neutral], axis=-1)
+
+
+def test_registered_meshes_share_one_topology_and_are_in_correspondence(pipeline_store):
+    derived = pipeline_store.table("derived")
+    rows = derived[derived["step"] == "meshes_aam_tps"]
+    faces = [pipeline_store.open_array(f"{p}/faces")[...] for p in rows["array_path"]]
+    assert all(np.array_equal(faces[0], f) for f in faces)
+    vertices = pipeline_store.open_array(f"{rows.iloc[0]['array_path']}/vertices_mm")
+    assert vertices.shape[1] >= 5000 and vertices.shape[2] == 3
+    aam, lk = [], []
+    for sequence_id in rows["sequence_id"]:
+        aam.append(_vertex_drift_mm(pipeline_store, sequence_id, "aam_tps"))
+        lk.append(_vertex_drift_mm(pipeline_store, sequence_id, "lk")
+                  if (sequence_id, "global_lk") in derived.set_index(["sequence_id", "step"]).index
+                  else None)
+    drift = np.concatenate([d.ravel() for d in aam])
+    drift = drift[np.isfinite(drift)]
+    assert np.mean(drift) < CORRESPONDENCE_MEAN_MM, np.mean(drift)
+    assert np.percentile(drift, 95) < CORRESPONDENCE_P95_MM, np.percentile(drift, 95)
+
+
+def test_procrustes_removes_the_planted_head_motion(pipeline_store):
+    derived = pipeline_store.table("derived")
+    rows = derived[derived["step"] == "procrustes_aam_tps"]
+    for row in rows.itertuples():
+        poses = pipeline_store.open_array(f"{row.array_path}/pose")[...]
+        truth = _raw(pipeline_store, row.sequence_id, "groundtruth/head_pose")[...]
+        # relative motion within the sequence: recovered vs planted
+        rel = poses @ np.linalg.inv(poses[0])
+        rel_true = truth @ np.linalg.inv(truth[0])
+        planted_deg = rotation_angle_deg(rel_true[:, :3, :3])
+        error_deg = rotation_angle_deg(rel[:, :3, :3] @ np.transpose(rel_true[:, :3, :3], (0, 2, 1)))
+        assert planted_deg.max() > 0.5                      # there was motion to remove
+        assert error_deg.max() < 0.5 * max(planted_deg.max(), 1.0), (error_deg.max(), planted_deg.max())
+        before = pipeline_store.open_array(f"{row.array_path}/rms_before_mm")[...]
+        after = pipeline_store.open_array(f"{row.array_path}/rms_after_mm")[...]
+        assert np.all(after <= before + 1e-6) and after.mean() < before.mean()
+
+
+@pytest.fixture(scope="module")
+def full_model_store(pipeline_store, tmp_path_factory):
+    copy = shutil.copytree(pipeline_store.url, tmp_path_factory.mktemp("full") / "store")
+    store = Store.open(copy, mode="r+")
+    report = run(store, "build_model", params={"name": "full", "variance_kept": 1.0},
+                 progress=False)
+    assert not report.failed
+    return store.refresh()
+
+
+def test_projection_and_reconstruction_with_all_components_is_exact(full_model_store):
+    model = open_model(full_model_store, "full")
+    derived = full_model_store.table("derived")
+    row = derived[derived["step"] == "procrustes_aam_tps"].iloc[0]
+    mesh = full_model_store.open_array(f"{row['array_path']}/vertices_mm")[3]
+    error = np.linalg.norm(model.reconstruct(model.project(mesh)) - mesh, axis=-1)
+    assert error.max() < 1e-3, error.max()
+    # and reconstruction error falls monotonically with the components kept
+    aligned = full_model_store.open_array(f"{row['array_path']}/vertices_mm")[...]
+    report = resynthesis_report(model, aligned)
+    errors = report["mean_error_mm"].to_numpy()
+    assert np.all(np.diff(errors) <= 1e-6) and errors[0] > 10 * errors[-1]
+    b_t = full_model_store.open_array(
+        f"{derived[(derived['step'] == 'model_full') & (derived['sequence_id'] == row['sequence_id'])].iloc[0]['array_path']}/b_shape")
+    assert b_t.shape == (aligned.shape[0], model.shape.n_components)
+
+
+def test_au26_synthesis_moves_the_chin_most(pipeline_store):
+    model = open_model(pipeline_store, "default")
+    neutral = model.synthesise("26", intensity=0.0)
+    jaw = model.synthesise("26", intensity=1.0)
+    moved = np.linalg.norm(jaw - neutral, axis=1)
+    t = model.uv_grid[:, 1]                        # OBJ t runs upward
+    chin = t < np.quantile(t, 0.2)
+    brow = t > np.quantile(t, 0.8)
+    assert moved[chin].mean() > 3 * moved[brow].mean(), (moved[chin].mean(), moved[brow].mean())
+    assert moved.max() > 2.0                       # mm: a visible jaw drop
+    assert chin[np.argmax(moved)] or t[np.argmax(moved)] < np.median(t)
+
+
+def test_model_commands_write_tables_figures_and_meshes(pipeline_store, tmp_path, capsys):
+    url = pipeline_store.url
+    assert main(["model", url, "default", "--info", "--png", str(tmp_path / "var.png"),
+                 "--figures", str(tmp_path / "fig")]) == 0
+    out = capsys.readouterr().out
+    assert "explained" in out and "cumulative" in out
+    assert (tmp_path / "var.png").stat().st_size > 5000
+    assert (tmp_path / "fig" / "default_modes.png").stat().st_size > 5000
+    assert main(["synthesise", url, "default", "12+10", "--out", str(tmp_path / "face.obj")]) == 0
+    mesh = trimesh.load(tmp_path / "face.obj", process=False)
+    model = open_model(pipeline_store, "default")
+    assert len(mesh.vertices) == model.n_vertices and mesh.visual.uv is not None
+    sequence_id = pipeline_store.table("sequences")["sequence_id"].iloc[0]
+    assert main(["resynthesise", url, "default", sequence_id, "--out", str(tmp_path / "re")]) == 0
+    n_frames = int(pipeline_store.table("sequences").set_index("sequence_id").loc[sequence_id, "n_frames"])
+    assert len(list((tmp_path / "re").glob("*.obj"))) == n_frames
+    assert "storage_ratio" in capsys.readouterr().out
