@@ -79,9 +79,14 @@ def figure3(per_frame: pd.DataFrame, path: "str | os.PathLike",
     return _save(fig, path)
 
 
-def canonical_checkerboard(canonical_mm: np.ndarray, square_mm: float = 10.0) -> np.ndarray:
-    """A checkerboard painted on the canonical face: squares of ``square_mm``
-    in canonical x and y. NaN input (undefined) gives mid-grey.
+def canonical_checkerboard(canonical_mm: np.ndarray, square_mm: float = 10.0,
+                           square_deg: float = 6.0) -> np.ndarray:
+    """A checkerboard painted on the canonical face surface.
+
+    Squares are ``square_deg`` of azimuth around the head's vertical axis
+    (``atan2(x, z)``, x lateral and z forward in the canonical frame) by
+    ``square_mm`` of height (y), so they stay roughly square on the
+    cylinder-like face. NaN input (undefined) gives mid-grey.
 
     Parameters
     ----------
@@ -91,14 +96,15 @@ def canonical_checkerboard(canonical_mm: np.ndarray, square_mm: float = 10.0) ->
     -------
     (rows, cols, 3) uint8 RGB
     """
-    x, y = canonical_mm[..., 0], canonical_mm[..., 1]
+    x, y, z = canonical_mm[..., 0], canonical_mm[..., 1], canonical_mm[..., 2]
     with np.errstate(invalid="ignore"):
-        parity = (np.floor(x / square_mm) + np.floor(y / square_mm)) % 2
+        azimuth = np.degrees(np.arctan2(x, z))
+        parity = (np.floor(azimuth / square_deg) + np.floor(y / square_mm)) % 2
     grey = np.where(np.isfinite(parity), np.where(parity == 0, 235, 20), 128).astype(np.uint8)
     return np.repeat(grey[..., None], 3, axis=2)
 
 
-def figure4(panels: Mapping, path: "str | os.PathLike", *, vmax_mm: float | None = None) -> str:
+def figure4(panels: Mapping, path: "str | os.PathLike", *, vmax_mm: float = 5.0) -> str:
     """One sequence's peak frame registered to its neutral frame by each method.
 
     Parameters
@@ -112,19 +118,15 @@ def figure4(panels: Mapping, path: "str | os.PathLike", *, vmax_mm: float | None
         ``canonical_checker`` (the canonical checkerboard the registered
         pixels truly show) and ``error_mm`` (the dense error map).
     path : path-like
-    vmax_mm : float, optional
-        Top of the heat-map scale (default: the largest 95th percentile
-        among the methods, at least 1 mm).
+    vmax_mm : float
+        Top of the heat-map scale (the same for every method and figure, so
+        panels compare; larger errors saturate).
 
     Returns
     -------
     str
     """
     methods = list(panels["methods"])
-    if vmax_mm is None:
-        tops = [np.nanpercentile(panels["methods"][m]["error_mm"], 95) for m in methods
-                if np.isfinite(panels["methods"][m]["error_mm"]).any()]
-        vmax_mm = max([1.0] + tops)
     rows, cols = panels["neutral_texture"].shape[:2]
     width = 2.6
     fig = Figure(figsize=(4 * width + 0.8, (len(methods) + 1) * width * rows / cols + 0.8),
@@ -158,7 +160,8 @@ def figure4(panels: Mapping, path: "str | os.PathLike", *, vmax_mm: float | None
         mean = float(np.nanmean(p["error_mm"])) if np.isfinite(p["error_mm"]).any() else float("nan")
         row[3].set_title(f"{label}: dense error, mean {mean:.2f} mm", fontsize=8)
     if image is not None:
-        fig.colorbar(image, ax=axes[1:, 3].tolist(), label="dense error (mm)", shrink=0.8)
+        fig.colorbar(image, ax=axes[1:, 3].tolist(), label="dense error (mm)", shrink=0.8,
+                     extend="max")
     fig.suptitle(f"Figure 4: {panels['title']}", fontsize=10)
     return _save(fig, path)
 

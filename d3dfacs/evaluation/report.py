@@ -128,63 +128,66 @@ def render_report(*, context: Mapping, headline_table: pd.DataFrame, table2: pd.
         return f"![{name}]({figures[name]})" if name in figures else "(not drawn)"
 
     rows, cols = context["resolution"]
-    out = [
-        "# d3dfacs evaluation report\n",
-        f"Store `{context['store']}`, {context['n_sequences']} sequence(s)"
-        f"{' selected by ' + repr(context['where']) if context.get('where') else ''}, "
-        f"methods {', '.join(context['methods'])}; UV maps {rows}x{cols}. "
-        f"Created {context['created']}. Definitions of every measure and file: "
-        "`schemas/evaluation.md`.\n",
-        "## Headline\n",
-        f"Landmark errors are mean Euclidean px **scaled to 1024x1280** (x {context['scale']:.3g} "
-        f"= 1024/{rows}), averaged over sequences; dense errors are mm on the ground-truth "
+    where = f" selected by `{context['where']}`" if context.get("where") else ""
+    blocks = [
+        "# d3dfacs evaluation report",
+        f"Store `{context['store']}`, {context['n_sequences']} sequence(s){where}, methods "
+        f"{', '.join(context['methods'])}; UV maps {rows}x{cols}. Created {context['created']}. "
+        "Definitions of every measure and file: `schemas/evaluation.md`.",
+        "## Headline",
+        f"Landmark errors are mean Euclidean px **scaled to 1024x1280** (x {context['scale']:.3g}"
+        f" = 1024/{rows}), averaged over sequences; dense errors are mm on the ground-truth "
         "canonical face surface, pooled over every measured pixel of every non-neutral frame; "
-        "folds are pixels of the neutral face where the warp's Jacobian determinant is <= 0.\n",
+        "folds are pixels of the neutral face where the warp's Jacobian determinant is <= 0.",
         markdown_table(headline_table, 3, HEADLINE_HEADERS),
     ]
     if len(missing):
         counts = missing.groupby("step")["sequence_id"].count()
-        out += ["\n**Missing pipeline outputs** (not evaluated; rerun with `--compute`): "
-                + ", ".join(f"{step} ({n} sequence(s))" for step, n in counts.items()) + "\n"]
+        blocks.append("**Missing pipeline outputs** (not evaluated; rerun with `--compute`): "
+                      + ", ".join(f"{step} ({n} sequence(s))" for step, n in counts.items()))
     if context.get("skipped"):
-        out += [f"\nSequences without ground truth (skipped): {', '.join(context['skipped'])}\n"]
-    out += ["\n## Table 2: landmark tracking error, ours beside the paper's\n",
-            "Mean Euclidean error (px @1024x1280) between tracked and ground-truth landmarks "
-            "over all frames of each sequence. Protocol as the paper's: a per-sequence AAM "
-            "trained on 3 annotated frames, points initialised on the first annotated frame "
-            "for both the AAM and LK. A store sequence matches a Table-2 row when its folder "
-            "has the same AU numbers.\n",
-            markdown_table(table2, 1, TABLE2_HEADERS) if len(table2)
-            else "(the store holds none of the 8 Table-2 combos)\n",
-            "\n### Every sequence\n",
-            markdown_table(tracking_means.drop(columns=["subject", "folder"]), 2),
-            "\n## Figure 3: tracking error per frame\n", link("figure3"), "\n",
-            "\n## Dense correspondence error\n",
-            "For each neutral-frame pixel p: || C_t(w_t(p)) - C_n(p) || in mm, with C the "
-            "frames' ground-truth canonical images and w_t the method's warp; measured where the "
-            "neutral frame covers p and frame t covers all four bilinear neighbours of w_t(p)"
-            + (f"; every {context['frame_step']}th frame" if context.get("frame_step", 1) > 1
-               else "") + ".\n",
-            markdown_table(dense_sequences, 3), "\n", link("dense_error_per_frame"), "\n",
-            "\n## Figure 4: peak frames registered to neutral\n",
-            "Per sequence: the registered peak texture, a UV checkerboard pulled through the "
-            "warp (shows how the warp moves pixels; folds mirror squares), the canonical "
-            "checkerboard (10 mm squares on the true face surface) the registered pixels "
-            "really show (a perfect registration reproduces the neutral's), and the dense "
-            "error heat-map.\n"]
-    out += [link(name) + "\n" for name in sorted(figures) if name.startswith("figure4")]
-    out += ["\n## Model quality\n"]
+        blocks.append(f"Sequences without ground truth (skipped): {', '.join(context['skipped'])}")
+    step = context.get("frame_step", 1)
+    blocks += [
+        "## Table 2: landmark tracking error, ours beside the paper's",
+        "Mean Euclidean error (px @1024x1280) between tracked and ground-truth landmarks "
+        "over all frames of each sequence. Protocol as the paper's: a per-sequence AAM "
+        "trained on 3 annotated frames, points initialised on the first annotated frame "
+        "for both the AAM and LK. A store sequence matches a Table-2 row when its folder "
+        "has the same AU numbers.",
+        markdown_table(table2, 1, TABLE2_HEADERS) if len(table2)
+        else "(the store holds none of the 8 Table-2 combos)",
+        "### Every sequence",
+        markdown_table(tracking_means.drop(columns=["subject", "folder"]), 2),
+        "## Figure 3: tracking error per frame", link("figure3"),
+        "## Dense correspondence error",
+        "For each neutral-frame pixel p: ||C_t(w_t(p)) - C_n(p)|| in mm, with C the frames' "
+        "ground-truth canonical images and w_t the method's warp; measured where the neutral "
+        "frame covers p and frame t covers all four bilinear neighbours of w_t(p)"
+        + (f"; every {step}th frame" if step > 1 else "") + ". Pooled over non-neutral frames.",
+        markdown_table(dense_sequences, 3), link("dense_error_per_frame"),
+        "## Figure 4: peak frames registered to neutral",
+        "Per sequence: the registered peak texture; a UV checkerboard pulled through the "
+        "warp (how the warp moves pixels; folds mirror squares); the canonical checkerboard "
+        "(6 deg x 10 mm squares on the true face surface) that the registered pixels really "
+        "show (a perfect registration reproduces the neutral's, top row); and the dense "
+        "error heat-map (0-5 mm, saturating).",
+    ]
+    blocks += [link(name) for name in sorted(figures) if name.startswith("figure4")]
+    blocks.append("## Model quality")
     if model_curves is None:
-        out += [(model_info or {}).get("note", "No model evaluated.") + "\n"]
+        blocks.append((model_info or {}).get("note", "No model evaluated."))
     else:
         info = dict(model_info or {})
-        out += [f"Model `{info.get('name')}` (method {info.get('method')}): "
-                f"{info.get('n_training_frames')} frames of {info.get('n_sequences')} sequences, "
-                f"{info.get('n_vertices')} vertices evaluated"
-                f"{' (subsampled)' if info.get('subsampled') else ''}. Held-out folds: "
-                f"{info.get('fold_kind')}-exclusive, {len(info.get('folds', []))} fold(s). "
-                "Errors are mean per-vertex Euclidean distances (mm) between "
-                "Procrustes-aligned meshes.\n",
-                markdown_table(model_curves, 3), "\n", link("model_quality"), "\n"]
-    out += ["\n## Files\n"] + [f"- `{name}`\n" for name in files]
-    return "".join(out)
+        blocks += [f"Model `{info.get('name')}` (method {info.get('method')}, "
+                   f"{info.get('model_components')} stored components): "
+                   f"{info.get('n_training_frames')} frames of {info.get('n_sequences')} "
+                   f"sequences, {info.get('n_vertices')} vertices evaluated"
+                   f"{' (evenly subsampled)' if info.get('subsampled') else ''}. Held-out "
+                   f"folds: {info.get('fold_kind')}-exclusive, {len(info.get('folds', []))} "
+                   "fold(s). Errors are mean per-vertex Euclidean distances (mm) between "
+                   "Procrustes-aligned meshes; `train_reconstruction_mm` is the stored model "
+                   "on its own training meshes.",
+                   markdown_table(model_curves, 3), link("model_quality")]
+    blocks += ["## Files", "\n".join(f"- `{name}`" for name in files)]
+    return "\n\n".join(b.rstrip("\n") for b in blocks) + "\n"
