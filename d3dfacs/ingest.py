@@ -51,6 +51,7 @@ RESERVED_DIRS = {"annotations", "groundtruth"}
 METRES_TO_MM = 1000.0
 TEXTURE_DIMS = ("frame", "v", "u", "rgb")
 BMP_WIDTH_BYTE = 18  # offset of the width field in a BMP info header
+TEXTURE_BLOCK_BYTES = 32 << 20  # texture frames buffered per write (8 at 1024x1280)
 
 
 # -- results ------------------------------------------------------------------
@@ -284,10 +285,10 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
 def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
     """Coding sheet: ``{(subject, folder): (FacsCombo, peak)}``, error rows, and
     ``{(subject, folder): error row}`` for bad rows whose sequence is known."""
-    from .io.coding import read_coding_sheet
     path = raw / "facs_coding.csv"
     if not path.exists():
         return {}, [], {}
+    from .io.coding_sheet import read_coding_sheet
     table, problems = read_coding_sheet(path)
     coded = {}
     for record in table.itertuples(index=False):
@@ -546,7 +547,7 @@ def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
                                         sequence_id=sequence_id))
         return result
     key = content_hash(spec, checksums)
-    store = Store.open(spec.store_url, storage_options=spec.storage_options, mode="r+")
+    store = _task_store(spec.store_url, spec.storage_options)
     prefix = store.new_array_prefix(sequence_id, "raw", key[:16])
     if spec.catalogued_hash == key and store.prefix_is_complete(prefix):
         return SequenceResult(sequence_id, "unchanged")
@@ -557,6 +558,8 @@ def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
         result.errors.append(_from_input_error(error, stage, spec.raw, sequence_id))
         _discard(store, prefix)
         return result
+    except ImportError:
+        raise  # a broken installation, not bad input
     except Exception as error:  # noqa: BLE001 - one bad sequence must not stop the run
         result.errors.append(_error_row(f"{type(error).__name__}: {error}", "write",
                                         path=sequence_id, sequence_id=sequence_id))
@@ -573,6 +576,21 @@ def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
     result.au_codes = catalogue.au_code_rows(sequence_id, combo)
     result.n_frames, result.bytes_read = len(frame_numbers), sizes
     return result
+
+
+_TASK_STORES: dict[str, Store] = {}
+
+
+def _task_store(url: str, storage_options: dict | None) -> Store:
+    """The worker process's handle on the store, refreshed to the current version.
+
+    Opening (and validating) once per process rather than per task: a task
+    only reads ``CURRENT`` and the tables that changed since.
+    """
+    store = _TASK_STORES.get(url)
+    if store is None:
+        store = _TASK_STORES[url] = Store.open(url, storage_options=storage_options, mode="r+")
+    return store.refresh()
 
 
 def _stage_of(error: InputError, spec: SequenceSpec) -> str:
@@ -610,10 +628,7 @@ def _write_sequence(store: Store, spec: SequenceSpec, prefix: str,
     if spec.with_groundtruth:
         _read_groundtruth(spec, raw, arrays, [r["n_vertices"] for r in frame_rows])
     annotation_rows = _read_annotations(spec, raw, arrays)
-    for name, (data, dims, attrs) in arrays.items():
-        array = store.create_array(group, name, data.shape, data.dtype, dims, attrs)
-        if data.size:
-            array[...] = data
+    store.put_arrays(prefix, arrays)
     store.finish_prefix(group)
     return frame_rows, annotation_rows
 
@@ -624,6 +639,8 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
     vertices, uvs, faces_v, faces_vt, rows = [], [], [], [], []
     texture = None
     first_shape = None
+    pending: list[np.ndarray] = []  # texture frames not yet written
+    written = 0
     for index, files in enumerate(spec.frames):
         mesh_path = raw / files.mesh
         mesh = read_obj(mesh_path, source=files.mesh)
@@ -642,7 +659,11 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
             raise InputError(f"texture is {image.shape[1]}x{image.shape[0]} (WxH) but the "
                              f"sequence's first frame is {first_shape[1]}x{first_shape[0]}",
                              files.texture, byte=BMP_WIDTH_BYTE)
-        texture[index] = image
+        pending.append(image)
+        if len(pending) * image.nbytes >= TEXTURE_BLOCK_BYTES:
+            # Block writes: one zarr round trip per block, not per frame.
+            texture[written:written + len(pending)] = np.stack(pending)
+            written, pending = written + len(pending), []
         vertices.append(np.asarray(mesh.vertices, dtype=np.float32))
         uvs.append(np.asarray(mesh.uvs, dtype=np.float32).reshape(-1, 2))
         faces_v.append(fv)
@@ -652,6 +673,8 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
                      "n_vertices": len(mesh.vertices), "n_uvs": len(uvs[-1]), "n_faces": len(fv),
                      "obj_sha256": checksums[files.mesh], "bmp_sha256": checksums[files.texture],
                      "is_peak": files.frame == spec.peak_frame})
+    if pending:
+        texture[written:written + len(pending)] = np.stack(pending)
     ragged = {"vertex": vertices, "uv": uvs, "face": faces_v}
     arrays["vertices_mm"] = (np.concatenate(vertices), ("vertex", "xyz"), {"units": "mm"})
     arrays["uvs"] = (np.concatenate(uvs), ("uv", "st"),
@@ -674,7 +697,7 @@ def _write_flame(store, group, spec, raw, checksums, arrays) -> list[dict]:
     stacked, rows, faces = [], [], None
     for index, files in enumerate(spec.frames):
         path = raw / files.mesh
-        mesh = read_ply(path)
+        mesh = read_ply(path, source=files.mesh)
         _check_mesh(mesh, path, files.mesh)
         mesh_faces = np.asarray(mesh.faces, dtype=np.int32)
         if faces is None:
@@ -708,10 +731,16 @@ def _read_groundtruth(spec, raw, arrays, n_vertices) -> None:
         if len(parts["canonical_mm"][-1]) != n:
             raise InputError(f"canonical_mm has {len(parts['canonical_mm'][-1])} rows, the "
                              f"mesh {n} vertices", files.groundtruth)
-    arrays["groundtruth/canonical_mm"] = (np.concatenate(parts["canonical_mm"]).astype(np.float32),
-                                          ("vertex", "xyz"), {"units": "mm", "ragged_by": "vertex_offsets"})
-    arrays["groundtruth/canonical_param"] = (np.concatenate(parts["canonical_param"]).astype(np.float32),
-                                             ("vertex", "param"), {"ragged_by": "vertex_offsets"})
+    if spec.format == "flame-ply":  # one topology: (frame, vertex, ...) like the meshes
+        arrays["groundtruth/canonical_mm"] = (np.stack(parts["canonical_mm"]).astype(np.float32),
+                                              ("frame", "vertex", "xyz"), {"units": "mm"})
+        arrays["groundtruth/canonical_param"] = (np.stack(parts["canonical_param"]).astype(np.float32),
+                                                 ("frame", "vertex", "param"), {})
+    else:
+        arrays["groundtruth/canonical_mm"] = (np.concatenate(parts["canonical_mm"]).astype(np.float32),
+                                              ("vertex", "xyz"), {"units": "mm", "ragged_by": "vertex_offsets"})
+        arrays["groundtruth/canonical_param"] = (np.concatenate(parts["canonical_param"]).astype(np.float32),
+                                                 ("vertex", "param"), {"ragged_by": "vertex_offsets"})
     arrays["groundtruth/landmarks_px"] = (np.stack(parts["landmarks_px"]).astype(np.float32),
                                           ("frame", "landmark", "xy"), {"units": "px"})
     arrays["groundtruth/landmarks_mm"] = (np.stack(parts["landmarks_mm"]).astype(np.float32),
@@ -724,7 +753,7 @@ def _read_annotations(spec, raw, arrays) -> list[dict]:
     from .io.landmarks import read_pts
     points, frames, rows = [], [], []
     for frame, rel in spec.annotations:
-        landmarks = np.asarray(read_pts(raw / rel), dtype=np.float32)
+        landmarks = np.asarray(read_pts(raw / rel, source=rel), dtype=np.float32)
         points.append(landmarks)
         frames.append(frame)
         rows.append({"sequence_id": spec.sequence_id, "frame": frame, "path": rel,

@@ -582,10 +582,8 @@ class Store:
                for p in visible):
             raise StoreError(f"{self.url}: refusing to write under {prefix!r}: the "
                              "catalogue refers to it; use a new prefix")
-        group = zarr.open_group(self._make_zarr_store(read_only=False), path=prefix, mode="w")
-        group.attrs.update({"created_at": _now().isoformat(), "complete": False,
-                            **dict(attrs or {})})
-        return group
+        return zarr.open_group(self.zarr_root.store, path=prefix, mode="w", attributes={
+            "created_at": _now().isoformat(), "complete": False, **dict(attrs or {})})
 
     def create_array(self, group: zarr.Group, name: str, shape: Sequence[int], dtype: Any,
                      dimension_names: Sequence[str], attrs: Mapping | None = None,
@@ -631,14 +629,48 @@ class Store:
             ``prefix``. Its group gets ``complete: true`` after the last array.
         """
         group = self.begin_prefix(prefix, attrs)
-        for name, (data, dimension_names, array_attrs) in arrays.items():
-            data = np.asarray(data)
-            array = self.create_array(group, name, data.shape, data.dtype, dimension_names,
-                                      array_attrs, (chunks or {}).get(name))
-            if data.size:
-                array[...] = data
+        self.put_arrays(prefix, arrays, chunks)
         self.finish_prefix(group)
         return prefix.strip("/")
+
+    def put_arrays(self, prefix: str,
+                   arrays: Mapping[str, tuple[np.ndarray, Sequence[str], Mapping]],
+                   chunks: Mapping[str, Sequence[int]] | None = None) -> None:
+        """Write whole arrays into a prefix opened by :meth:`begin_prefix`.
+
+        The arrays are created and written concurrently (zarr's async API):
+        per-array metadata round trips, not bytes, dominate small arrays.
+        """
+        import asyncio
+        import zarr.api.asynchronous as zarr_async
+        from zarr.core.sync import sync
+        self._require_writable()
+        zarr_store = self.zarr_root.store
+        specs = []
+        for name, (data, dimension_names, array_attrs) in arrays.items():
+            data = np.ascontiguousarray(data)
+            if len(dimension_names) != data.ndim:
+                raise ParameterError(f"{name}: {len(dimension_names)} dimension names for "
+                                     f"{data.ndim} dimensions")
+            chunk = (chunks or {}).get(name)
+            specs.append(dict(
+                name=_join(prefix.strip("/"), name), shape=data.shape, dtype=data.dtype,
+                chunks=tuple(chunk) if chunk is not None else default_chunks(
+                    data.shape, data.dtype, dimension_names),
+                compressors=default_compressor(data.dtype, dimension_names),
+                dimension_names=tuple(dimension_names), attributes=dict(array_attrs or {}),
+                fill_value=0, data=data))
+
+        async def write_one(spec):
+            data = spec.pop("data")
+            array = await zarr_async.create_array(zarr_store, overwrite=True, **spec)
+            if data.size:
+                await array.setitem(Ellipsis, data)
+
+        async def write_all():
+            await asyncio.gather(*(write_one(spec) for spec in specs))
+
+        sync(write_all())
 
     # -- garbage collection -----------------------------------------------------
 
