@@ -541,15 +541,21 @@ def _sha256(path: str) -> str:
     return digest.hexdigest()
 
 
-def _leading_blocks(array) -> Iterator[np.ndarray]:
+def _leading_blocks(array, label: str) -> Iterator[np.ndarray]:
     """The array as consecutive C-order pieces along its first axis, one
     stored chunk (or shard) row at a time."""
     if array.ndim == 0:
         yield np.asarray(array[...])
         return
-    step = max(1, (array.shards or array.chunks)[0])
+    stored = getattr(array, "shards", None) or getattr(array, "chunks", None) or array.shape
+    step = max(1, int(stored[0]))
     for start in range(0, array.shape[0], step):
-        yield np.ascontiguousarray(array[start:start + step])
+        try:
+            block = np.ascontiguousarray(array[start:start + step])
+        except Exception as error:  # a codec error of any kind: name the rows
+            raise StoreError(f"{label}: rows {start}..{start + step - 1} cannot be read "
+                             f"({type(error).__name__}: {error})") from None
+        yield block
 
 
 def write_npz_streaming(path: str, arrays: Sequence[tuple[str, Any]], bar=None) -> int:
@@ -580,7 +586,8 @@ def write_npz_streaming(path: str, arrays: Sequence[tuple[str, Any]], bar=None) 
                       "fortran_order": False, "shape": tuple(int(s) for s in array.shape)}
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array_header_1_0(member, header)
-                for block in _leading_blocks(array):
+                label = f"zarr/{array.path}" if hasattr(array, "path") else name
+                for block in _leading_blocks(array, label):
                     member.write(block.tobytes())
                     written += block.nbytes
                     if bar is not None:
@@ -630,7 +637,8 @@ def _write_meshes(parent, fmt: str, stage: Stage, sequence, items, frames, root:
             continue
         folder = os.path.join(str(sequence.subject), str(sequence.folder), item.step)
         os.makedirs(os.path.join(root, folder), exist_ok=True)
-        for index, vertices, uvs, faces_v, faces_vt, source in _frame_meshes(parent, item):
+        for index, vertices, uvs, faces_v, faces_vt, source in _guarded(
+                _frame_meshes(parent, item), f"{parent.url}: zarr/{item.prefix}"):
             frame = int(numbers.get(index, index))
             relative = os.path.join(folder, f"{frame:06d}.{fmt}")
             target = os.path.join(root, relative)
@@ -643,6 +651,21 @@ def _write_meshes(parent, fmt: str, stage: Stage, sequence, items, frames, root:
             rows.append(_manifest_row(sequence, stage, item.step, relative, target, source,
                                       frame=frame, frame_index=index))
     return rows
+
+
+def _guarded(frames: Iterator, label: str) -> Iterator:
+    """Re-raise a failed read (a damaged chunk) as a StoreError naming the prefix."""
+    while True:
+        try:
+            value = next(frames)
+        except StopIteration:
+            return
+        except D3dfacsError:
+            raise
+        except Exception as error:
+            raise StoreError(f"{label}: cannot be read ({type(error).__name__}: "
+                             f"{error})") from None
+        yield value
 
 
 def _manifest_row(sequence, stage: Stage, step: str, relative: str, target: str, source: str,
