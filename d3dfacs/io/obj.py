@@ -339,8 +339,8 @@ def _parse_coords(data, j, n, out, row, needed, kind, line, err):
     the caller. Returns the index past the statement, or -1 on failure
     (with ``err`` filled).
     """
-    # A fixed-count loop for the columns kept, then one for extra columns
-    # (w, or vertex colours): about 1.5x faster than a single open loop.
+    # A fixed-count loop for the columns kept, then a check of any extra
+    # columns: about 1.5x faster than a single open loop.
     for count in range(needed):
         j = _skip_space(data, j, n)
         if _at_end(data, j, n):
@@ -353,7 +353,15 @@ def _parse_coords(data, j, n, out, row, needed, kind, line, err):
             return -1
         out[row, count] = value if status == 0 else np.nan
     j = _skip_space(data, j, n)
-    count = needed
+    if _at_end(data, j, n):
+        return j
+    return _check_extra_numbers(data, j, n, needed, kind, line, err)
+
+
+@numba.njit(cache=True)
+def _check_extra_numbers(data, j, n, count, kind, line, err):
+    """Check the columns after those kept (``w``, vertex colours); a call
+    of its own as it is rare, so its parser is not inlined once more."""
     while not _at_end(data, j, n):
         start = j
         value, j, status = _parse_float(data, j, n)
@@ -456,29 +464,28 @@ def _parse(data, vertices, uvs, normals, faces_v, faces_vt, faces_vn, err, offse
         i = _skip_space(data, i, n)
         kind, j = _keyword(data, i, n)
         if kind == _V or kind == _VT or kind == _VN:
-            if kind == _V:
-                if nv >= total_v:
-                    _fail(err, _E_INTERNAL, line, i, j, 0, 0, 0)
-                    return file_form
-                j = _parse_coords(data, j, n, vertices, nv, 3, 0, line, err)
-                offsets[0, nv] = line_start
-                nv += 1
-            elif kind == _VT:
-                if nvt >= total_vt:
-                    _fail(err, _E_INTERNAL, line, i, j, 0, 0, 0)
-                    return file_form
-                j = _parse_coords(data, j, n, uvs, nvt, 2, 1, line, err)
-                offsets[1, nvt] = line_start
-                nvt += 1
+            # One call site for the three kinds keeps the compiled code (and
+            # numba's compile time) small.
+            k = kind - _V
+            if k == 0:
+                out, row, needed = vertices, nv, 3
+            elif k == 1:
+                out, row, needed = uvs, nvt, 2
             else:
-                if nvn >= total_vn:
-                    _fail(err, _E_INTERNAL, line, i, j, 0, 0, 0)
-                    return file_form
-                j = _parse_coords(data, j, n, normals, nvn, 3, 2, line, err)
-                offsets[2, nvn] = line_start
-                nvn += 1
+                out, row, needed = normals, nvn, 3
+            if row >= out.shape[0]:
+                _fail(err, _E_INTERNAL, line, i, j, 0, 0, 0)
+                return file_form
+            j = _parse_coords(data, j, n, out, row, needed, k, line, err)
             if j < 0:
                 return file_form
+            offsets[k, row] = line_start
+            if k == 0:
+                nv += 1
+            elif k == 1:
+                nvt += 1
+            else:
+                nvn += 1
         elif kind == _F:
             # Corners 1-3 make the first triangle; each further corner adds
             # one (fan triangulation). Fixed-count first loop for speed.
