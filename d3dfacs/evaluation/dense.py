@@ -165,9 +165,10 @@ class ErrorHistogram:
     """Pooled error distribution over many frames, in bounded memory.
 
     Errors fall in bins of ``bin_mm`` from 0 to ``range_mm`` plus one
-    overflow bin; the mean, maximum and share above the threshold are exact,
-    percentiles are interpolated within a bin (error <= ``bin_mm``; above
-    ``range_mm`` they report ``max_mm``).
+    overflow bin; the mean, maximum and share above the threshold are exact;
+    a percentile is interpolated inside the bin holding the empirical
+    (inverted-CDF) percentile, so it is within ``bin_mm`` of it (beyond
+    ``range_mm`` it reports ``max_mm``).
     """
 
     bin_mm: float = 0.005

@@ -1,0 +1,311 @@
+"""d3dfacs.evaluation: the measures on planted data, and the report on a small
+synthetic corpus run through the whole pipeline."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from d3dfacs.cli import main
+from d3dfacs.errors import ParameterError
+from d3dfacs.evaluation import (ErrorHistogram, canonical_image, dense_error_map, evaluate,
+                                holdout_folds, landmark_errors_px, model_quality, paper_table2)
+from d3dfacs.evaluation.dense import DENSE_FRAME_COLUMNS, merge_histograms
+from d3dfacs.evaluation.model_quality import QUALITY_COLUMNS
+from d3dfacs.evaluation.report import HEADLINE_COLUMNS
+from d3dfacs.evaluation.sources import frame_canonical_mesh
+from d3dfacs.evaluation.tracking import TRACKING_COLUMNS
+from d3dfacs.ingest import ingest
+from d3dfacs.registration.warp import identity_warp
+from d3dfacs.store import Store
+from d3dfacs.transforms import run
+
+COMBOS = ["1+2+4+5+20+25", "4+7+17+23", "12+10"]  # three of Table 2's eight
+SHAPE = (256, 320)
+
+
+# -- the measures on planted data -------------------------------------------------------
+
+def _cylinder_mesh(shape, shift_px=(0.0, 0.0), n=(40, 48)):
+    """A grid mesh in UV whose canonical points lie on a cylinder; the UVs
+    moved by ``shift_px`` (x right, y down) so that the same skin point
+    appears shifted by it in the image."""
+    rows, cols = shape
+    s, t = np.meshgrid(np.linspace(0.1, 0.9, n[1]), np.linspace(0.1, 0.9, n[0]))
+    theta = (s - 0.5) * np.pi * 0.8
+    canonical = np.stack([80 * np.sin(theta), (t - 0.5) * 200, 80 * np.cos(theta)], -1)
+    uv = np.stack([s + shift_px[0] / cols, t - shift_px[1] / rows], -1)
+    index = np.arange(n[0] * n[1]).reshape(n)
+    a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([b, d, c], -1).reshape(-1, 3)]).astype(np.int32)
+    return canonical.reshape(-1, 3), uv.reshape(-1, 2), faces, faces
+
+
+def _analytic_canonical(x_px, y_px, shape):
+    rows, cols = shape
+    s = (x_px + 0.5) / cols
+    t = 1 - (y_px + 0.5) / rows
+    theta = (s - 0.5) * np.pi * 0.8
+    return np.stack([80 * np.sin(theta), (t - 0.5) * 200, 80 * np.cos(theta)], -1)
+
+
+def test_the_true_warp_scores_zero_and_a_wrong_one_its_displacement_in_mm():
+    shift = (3.25, -1.5)
+    neutral_mm, neutral_mask = canonical_image(*_cylinder_mesh(SHAPE), SHAPE)
+    moved_mm, moved_mask = canonical_image(*_cylinder_mesh(SHAPE, shift), SHAPE)
+    identity = identity_warp(SHAPE)
+    truth = identity + np.array(shift, np.float32)
+
+    exact = dense_error_map(neutral_mm, neutral_mask, moved_mm, moved_mask, truth)
+    assert np.isfinite(exact).sum() > 0.5 * neutral_mask.sum()
+    assert np.nanmax(exact) < 0.05  # bilinear sampling of a piecewise-linear surface
+
+    wrong = dense_error_map(neutral_mm, neutral_mask, moved_mm, moved_mask, identity)
+    y, x = np.nonzero(np.isfinite(wrong))
+    expected = np.linalg.norm(_analytic_canonical(x - shift[0], y - shift[1], SHAPE)
+                              - _analytic_canonical(x, y, SHAPE), axis=-1)
+    assert np.nanmean(wrong) == pytest.approx(expected.mean(), rel=0.02)
+    assert expected.mean() > 1.0  # the shift is a gross error at this scale
+
+
+def test_undefined_where_the_neutral_or_the_frame_does_not_cover():
+    neutral_mm, neutral_mask = canonical_image(*_cylinder_mesh(SHAPE), SHAPE)
+    far = identity_warp(SHAPE) + np.array([400.0, 0.0], np.float32)  # off the map
+    error = dense_error_map(neutral_mm, neutral_mask, neutral_mm, neutral_mask, far)
+    assert not np.isfinite(error).any()
+    same = dense_error_map(neutral_mm, neutral_mask, neutral_mm, neutral_mask,
+                           identity_warp(SHAPE))
+    assert np.array_equal(np.isfinite(same), neutral_mask)
+    with pytest.raises(ParameterError, match="do not match"):
+        dense_error_map(neutral_mm[:10], neutral_mask[:10], neutral_mm, neutral_mask,
+                        identity_warp(SHAPE))
+
+
+def test_error_histogram_pools_like_numpy():
+    rng = np.random.default_rng(1)
+    parts = [rng.gamma(2.0, 0.8, size=5000), rng.gamma(1.0, 2.0, size=3000)]
+    maps = [np.where(rng.random(p.shape) < 0.1, np.nan, p) for p in parts]
+    pooled = merge_histograms(ErrorHistogram().add(m) for m in maps)
+    values = np.concatenate([m[np.isfinite(m)] for m in maps])
+    summary = pooled.summary()
+    assert summary["n_pixels"] == values.size
+    assert summary["mean_mm"] == pytest.approx(values.mean(), rel=1e-12)
+    assert summary["max_mm"] == pytest.approx(values.max())
+    assert summary["share_over_1mm"] == pytest.approx(np.mean(values > 1.0))
+    for q, key in ((50, "median_mm"), (95, "p95_mm")):
+        # Within one bin of the empirical (inverted-CDF) percentile.
+        exact = np.percentile(values, q, method="inverted_cdf")
+        assert abs(summary[key] - exact) <= pooled.bin_mm
+
+
+def test_landmark_error_is_the_mean_euclidean_distance():
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0, 300, size=(5, 47, 2))
+    tracked = truth + np.array([3.0, 4.0])
+    np.testing.assert_allclose(landmark_errors_px(tracked, truth), 5.0)
+    tracked[2, :10] = truth[2, :10]  # 10 of 47 exact in frame 2
+    assert landmark_errors_px(tracked, truth)[2] == pytest.approx(5.0 * 37 / 47)
+    with pytest.raises(ParameterError, match="landmarks, 2"):
+        landmark_errors_px(tracked[:, :, :1], truth[:, :, :1])
+
+
+def test_holdout_folds_are_subject_exclusive_when_possible():
+    ids = ["A/1", "A/2", "B/1", "C/1", "C/2"]
+    kind, folds = holdout_folds(ids, [i[0] for i in ids])
+    assert kind == "subject" and folds == [["A/1", "A/2"], ["B/1"], ["C/1", "C/2"]]
+    kind, folds = holdout_folds(["A/1", "A/2", "A/3"], ["A"] * 3, max_folds=2)
+    assert kind == "sequence" and folds == [["A/1"], ["A/3"]]
+    with pytest.raises(ParameterError):
+        holdout_folds(["A/1"], ["A"])
+
+
+def test_model_quality_on_a_planted_two_mode_shape_space():
+    rng = np.random.default_rng(3)
+    n_vertices, sigma = 200, 0.05
+    mean = rng.normal(0, 30, size=(n_vertices, 3))
+    modes = np.linalg.qr(rng.normal(size=(3 * n_vertices, 2)))[0].T.reshape(2, n_vertices, 3)
+    meshes, subjects = {}, {}
+    for i, sid in enumerate(["A/1", "A/2", "B/1", "B/2"]):
+        b = rng.normal(0, [40.0, 20.0], size=(30, 2))
+        meshes[sid] = (mean + np.einsum("fk,kvc->fvc", b, modes)
+                       + rng.normal(0, sigma, size=(30, n_vertices, 3)))
+        subjects[sid] = sid[0]
+    curves, info = model_quality(meshes, subjects, max_components=10, n_samples=40)
+    assert info["fold_kind"] == "subject" and len(info["folds"]) == 2
+    assert list(curves.columns) == [c for c in QUALITY_COLUMNS if c != "train_reconstruction_mm"]
+    by_k = curves.set_index("n_components")
+    # Two modes explain nearly everything; beyond them only noise remains:
+    # the held-out residual is then the noise's mean vertex length,
+    # sigma * 2 * sqrt(2 / pi) for 3D Gaussian noise.
+    assert by_k.loc[2, "compactness"] > 0.99
+    assert by_k.loc[1, "generalisation_mm"] > 5 * by_k.loc[2, "generalisation_mm"]
+    assert by_k.loc[2, "generalisation_mm"] == pytest.approx(sigma * 2 * np.sqrt(2 / np.pi),
+                                                             rel=0.1)
+    assert np.all(np.diff(curves["compactness"]) >= 0)
+    assert (curves["specificity_mm"] > 0).all() and curves["specificity_mm"].notna().all()
+
+
+# -- the report on a pipeline-run corpus -------------------------------------------------
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    from d3dfacs.synth import generate_corpus
+    root = tmp_path_factory.mktemp("evaluation")
+    generate_corpus(root / "raw", preset="small", seed=0, subjects=1, sequences=COMBOS,
+                    n_frames=12, resolution=SHAPE, n_vertices=4000, progress=False)
+    ingest(root / "raw", root / "store", with_groundtruth=True, workers=1, progress=False)
+    store = Store.open(root / "store", mode="r+")
+    for step in ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow"):
+        report = run(store, step, executor="serial", progress=False)
+        assert not report.failed, report.failed
+    return root
+
+
+@pytest.fixture(scope="module")
+def evaluated(corpus):
+    """One evaluation with --compute: the model chain runs first."""
+    store = Store.open(corpus / "store", mode="r+")
+    before = set(store.table("derived")["step"])
+    result = evaluate(store, out=corpus / "report", model="default", compute=True,
+                      figure4_sequences=1, n_samples=30)
+    return result, before, store.refresh()
+
+
+def test_compute_runs_the_missing_model_chain(evaluated):
+    result, before, store = evaluated
+    assert not {"procrustes_aam_tps", "model_default"} & before
+    after = set(store.table("derived")["step"])
+    assert {"global_aam_tps", "meshes_aam_tps", "procrustes_aam_tps", "model_default"} <= after
+    assert result.missing.empty
+    assert "model_quality" in result.tables
+
+
+def test_aam_tps_tracks_landmarks_better_than_lk_on_every_sequence(evaluated):
+    means = evaluated[0].tables["tracking_per_sequence"]
+    wide = means.pivot(index="sequence_id", columns="method", values="mean_error_px_1024")
+    assert len(wide) == len(COMBOS)
+    assert (wide["aam_tps"] < wide["lk"]).all(), wide
+
+
+def test_lk_drifts(evaluated):
+    frames = evaluated[0].tables["tracking_per_frame"]
+    lk = frames[frames["method"] == "lk"]
+    for sid, rows in lk.groupby("sequence_id"):
+        rows = rows.set_index("frame_index")["error_px_1024"]
+        assert rows.iloc[-1] > rows.loc[4], (sid, rows.to_dict())  # last frame vs frame 5
+
+
+def test_errors_are_scaled_to_1024_rows(evaluated, corpus):
+    frames = evaluated[0].tables["tracking_per_frame"]
+    np.testing.assert_allclose(frames["error_px_1024"], frames["error_px"] * 1024 / SHAPE[0])
+    store = Store.open(corpus / "store")
+    derived = store.table("derived")
+    row = derived[derived["step"] == "lk"].iloc[0]
+    stored = store.open_array(f"{row.array_path}/landmark_error_px")[...]
+    ours = frames[(frames["method"] == "lk") & (frames["sequence_id"] == row.sequence_id)]
+    np.testing.assert_allclose(ours.sort_values("frame_index")["error_px"], stored, rtol=1e-5)
+
+
+def test_aam_flow_dense_error_below_aam_tps(evaluated):
+    head = evaluated[0].headline.set_index("method")
+    assert head.loc["aam_flow", "dense_mean_mm"] < head.loc["aam_tps", "dense_mean_mm"], head
+
+
+def test_neutral_frame_dense_error_is_zero_for_every_method(evaluated):
+    frames = evaluated[0].tables["dense_per_frame"]
+    neutral = frames[frames["is_neutral"]]
+    assert sorted(neutral["method"]) == sorted(["lk", "lk_tps", "aam_tps", "aam_flow"] * 3)
+    assert (neutral["mean_mm"] < 0.05).all()
+    assert (neutral["coverage"] > 0.99).all()
+    moving = frames[~frames["is_neutral"]]
+    assert (moving.groupby("method")["mean_mm"].mean() > 0.1).all()  # the measure does see
+
+
+def test_a_frame_registered_to_itself_scores_zero(corpus):
+    store = Store.open(corpus / "store")
+    sequence = store.table("sequences").iloc[0]
+    raw = store.zarr_root[sequence["array_prefix"]]
+    image, mask = canonical_image(*frame_canonical_mesh(raw, 7), SHAPE)
+    error = dense_error_map(image, mask, image, mask, identity_warp(SHAPE))
+    assert np.isfinite(error).sum() > 0.8 * mask.sum()
+    assert np.nanmax(error) == 0.0
+
+
+def test_table2_lists_the_store_combos_beside_the_paper(evaluated):
+    table = evaluated[0].tables["table2"]
+    paper = paper_table2().set_index("sequence")
+    assert sorted(table["combo"]) == sorted(COMBOS)
+    for row in table.itertuples():
+        assert row.paper_lk_px == paper.loc[row.combo, "lk_px"]
+        assert row.paper_aam_tps_px == paper.loc[row.combo, "aam_tps_px"]
+        assert row.lk_over_aam_tps == pytest.approx(row.lk_px_1024 / row.aam_tps_px_1024)
+
+
+def test_report_files_exist_and_parse(evaluated):
+    result = evaluated[0]
+    text = result.report_path.read_text()
+    assert text.startswith("# d3dfacs evaluation report")
+    head_at = text.index("## Headline")
+    assert text.index("| method | name | sequences | landmark error (px @1024)") > head_at
+    assert text.index("## Headline") < text.index("## Table 2")
+    for method in ("lk", "lk_tps", "aam_tps", "aam_flow"):
+        assert f"| {method} |" in text
+    columns = {"headline": HEADLINE_COLUMNS, "tracking_per_frame": TRACKING_COLUMNS,
+               "dense_per_frame": DENSE_FRAME_COLUMNS, "model_quality": QUALITY_COLUMNS,
+               "table2": ["combo", "sequence_id", "aam_tps_px_1024", "lk_px_1024",
+                          "lk_tps_px_1024", "aam_flow_px_1024", "paper_aam_tps_px",
+                          "paper_lk_px", "lk_over_aam_tps", "paper_lk_over_aam_tps"],
+               "tracking_per_sequence": ["sequence_id", "subject", "folder", "method",
+                                         "n_frames", "mean_error_px", "mean_error_px_1024",
+                                         "last_error_px_1024", "max_error_px_1024"],
+               "dense_per_sequence": ["sequence_id", "method", "n_frames", "n_pixels",
+                                      "mean_mm", "median_mm", "p95_mm", "max_mm",
+                                      "share_over_1mm", "folds_total", "folds_per_frame"],
+               "missing": ["sequence_id", "step"]}
+    assert set(result.tables) == set(columns)
+    for name, expected in columns.items():
+        csv = pd.read_csv(result.out / f"{name}.csv")
+        parquet = pd.read_parquet(result.out / f"{name}.parquet")
+        assert list(csv.columns) == expected, name
+        assert list(parquet.columns) == expected, name
+        assert len(csv) == len(parquet) == len(result.tables[name]), name
+    assert len(pd.read_parquet(result.out / "dense_per_frame.parquet")) == 4 * 3 * 12
+    pngs = sorted(result.out.glob("*.png"))
+    assert {p.name for p in pngs} == {Path(p).name for p in result.figures.values()}
+    assert {"figure3", "dense_error_per_frame", "model_quality"} <= set(result.figures)
+    assert sum(name.startswith("figure4_") for name in result.figures) == 1
+    for png in pngs:
+        assert f"]({png.name})" in text
+        with Image.open(png) as image:
+            image.verify()
+        with Image.open(png) as image:
+            width, height = image.size
+        assert 300 <= width <= 4000 and 200 <= height <= 4000, (png.name, image.size)
+
+
+def test_cli_prints_the_report_path_the_headline_and_what_is_missing(corpus, tmp_path, capsys):
+    code = main(["evaluate", str(corpus / "store"), "--out", str(tmp_path / "r"),
+                 "--methods", "lk,aam_tps", "--where", "12+10", "--model", "absent",
+                 "--frame-step", "6", "--figure4", "0", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert f"report: {tmp_path / 'r' / 'report.md'}" in out
+    assert "landmark error (px @1024)" in out and "AAM-TPS" in out and "LK+TPS" not in out
+    assert "missing (not evaluated; use --compute): model_absent x1" in out
+    frames = pd.read_csv(tmp_path / "r" / "dense_per_frame.csv")
+    assert set(frames["frame_index"]) == {0, 6}  # every 6th frame (the neutral is 0)
+    assert "Model `absent` is not built" in (tmp_path / "r" / "report.md").read_text()
+
+
+def test_bad_arguments_raise_parameter_errors(corpus, tmp_path):
+    with pytest.raises(ParameterError, match="unknown"):
+        evaluate(corpus / "store", methods="lk,sift", out=tmp_path)
+    with pytest.raises(ParameterError, match="holds no sequences"):
+        evaluate(corpus / "store", where="43", out=tmp_path)
+    with pytest.raises(ParameterError, match="frame_step"):
+        evaluate(corpus / "store", frame_step=0, out=tmp_path)
