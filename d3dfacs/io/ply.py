@@ -175,6 +175,8 @@ def _fan(polygons: list[np.ndarray]) -> np.ndarray:
 
 
 def _check_faces(faces: np.ndarray, n_vertices: int, label: str, where) -> None:
+    if faces.size == 0 or (faces.min() >= 0 and faces.max() < n_vertices):
+        return
     bad = np.flatnonzero(((faces < 0) | (faces >= n_vertices)).any(axis=1))
     if len(bad):
         record = int(bad[0])
@@ -184,6 +186,8 @@ def _check_faces(faces: np.ndarray, n_vertices: int, label: str, where) -> None:
 
 
 def _check_vertices(vertices: np.ndarray, label: str, where) -> None:
+    if np.isfinite(vertices.sum()):  # one pass; the sum of finite values may
+        return                       # still overflow, then look closer
     bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
     if len(bad):
         raise InputError(f"vertex {int(bad[0])} has a non-finite coordinate",
