@@ -182,6 +182,29 @@ def test_meshes_subset_computed_with_its_template_and_lineage_reaches_the_parent
     assert chain[1]["store"] == sub.url and chain[2]["store"] == os.path.abspath(parent["url"])
 
 
+def test_meshes_stage_takes_procrustes_outputs_and_their_mean_when_present(parent, tmp_path):
+    url = tmp_path / "store"
+    shutil.copytree(parent["url"], url)
+    store = Store.open(url, mode="r+")
+    run(store, "procrustes", where={"all_of": "12"}, params={"method": "lk"}, progress=False)
+    sub = Store.open(materialise(store, where="12", stage="meshes:lk", out=tmp_path / "s",
+                                 progress=False).out)
+    derived = sub.table("derived")
+    assert sorted(zip(derived["sequence_id"], derived["step"])) == [
+        ("*", "procrustes_lk"), ("Joe/12", "meshes_lk"), ("Joe/12", "procrustes_lk")]
+    for row in derived.itertuples():
+        _assert_prefix_identical(store, sub, row.array_path)
+    mean = derived[derived["sequence_id"] == "*"].iloc[0]["array_path"]
+    assert sub.open_array(f"{mean}/mean_mm").shape[1] == 3
+    assert set(status(sub, steps=["procrustes_lk"])["state"]) == {"done"}
+    files = materialise(store, where="12", stage="meshes:lk", format="ply",
+                        out=tmp_path / "ply", progress=False)
+    n_frames = int(sub.table("sequences")["n_frames"].iloc[0])
+    assert files.files == 2 * n_frames
+    assert files.manifest["step"].value_counts().to_dict() == {"meshes_lk": n_frames,
+                                                              "procrustes_lk": n_frames}
+
+
 def test_existing_out_is_refused_and_overwrite_replaces_it(parent, tmp_path):
     out = tmp_path / "joe"
     materialise(parent["url"], subject="Joe", stage="raw", out=out, progress=False)
