@@ -172,3 +172,19 @@ def test_absurd_dimensions_refused_before_allocation():
 def test_missing_file(tmp_path):
     with pytest.raises(InputError, match="nothere.bmp"):
         read_bmp(tmp_path / "nothere.bmp")
+
+
+def test_empty_file(tmp_path):
+    path = tmp_path / "empty.bmp"
+    path.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty.bmp \(byte 0\): truncated file header"):
+        read_bmp(path)
+
+
+def test_file_object_and_bytes_inputs(tmp_path, image):
+    data = make_bmp(image, bits=32)
+    path = tmp_path / "t.bmp"
+    path.write_bytes(data)
+    with open(path, "rb") as f:
+        np.testing.assert_array_equal(read_bmp(f), image)
+    np.testing.assert_array_equal(read_bmp(bytearray(data)), image)

@@ -8,6 +8,7 @@ where a negative-stride numpy copy costs over 6 ms).
 """
 from __future__ import annotations
 
+import mmap
 import os
 import struct
 from dataclasses import dataclass
@@ -226,7 +227,28 @@ def read_bmp(path_or_bytes, *, source: str | None = None,
         dimensions the file is too small to hold (refused before any
         allocation), or a size other than ``expected_shape``.
     """
-    data, label = _input_bytes(path_or_bytes, source)
+    if isinstance(path_or_bytes, (bytes, bytearray, memoryview)) or hasattr(
+            path_or_bytes, "read"):
+        data, label = _input_bytes(path_or_bytes, source)
+        return _checked_decode(data, label, expected_shape)
+    label = str(source or os.fspath(path_or_bytes))
+    try:
+        with open(path_or_bytes, "rb") as f:
+            if os.fstat(f.fileno()).st_size == 0:
+                raise InputError("truncated file header (0 of 14 bytes)", source=label, byte=0)
+            try:
+                # Decoding straight from the page cache saves a 4 MB copy
+                # (half the time of a 1024x1280 frame).
+                mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):  # not a regular file
+                return _checked_decode(f.read(), label, expected_shape)
+            with mapped:
+                return _checked_decode(mapped, label, expected_shape)
+    except OSError as exc:
+        raise InputError(f"cannot read file: {exc.strerror or exc}", source=label) from exc
+
+
+def _checked_decode(data, label: str, expected_shape) -> np.ndarray:
     header = _parse_header(data, len(data), label)
     if expected_shape is not None and tuple(expected_shape[:2]) != header.shape[:2]:
         raise InputError(f"texture is {header.height}x{header.width}, expected "
