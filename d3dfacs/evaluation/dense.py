@@ -86,10 +86,12 @@ def sample_canonical(frame_mm: np.ndarray, frame_mask: np.ndarray,
     Notes
     -----
     Sampling uses ``cv2.remap`` (through
-    :func:`d3dfacs.registration.warp.resample`), which rounds positions to
-    1/32 px: at most 1/64 px times the canonical image's gradient, ~0.005 mm
-    at 1024x1280 and ~0.02 mm at 256x320. Integer positions (the identity)
-    are exact.
+    :func:`d3dfacs.registration.warp.resample`) in float32. With the OpenCV
+    5.1 used here it agrees with scipy's exact bilinear ``map_coordinates``
+    to float32 rounding (measured < 1e-4 mm, ``benchmarks/bench_evaluation.py``);
+    OpenCV versions that round float map positions to 1/32 px would add at
+    most 1/64 px times the canonical gradient (~0.005 mm at 1024x1280).
+    Integer positions (the identity) are exact.
     """
     warp = check_warp(warp)
     if np.shape(frame_mm)[:2] != np.shape(frame_mask) or np.shape(frame_mm)[2:] != (3,):
