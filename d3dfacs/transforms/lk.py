@@ -8,7 +8,9 @@ from ._register import (NEUTRAL_PARAMS, RASTERISE_STEP, choose_neutral, first_an
 from .base import RAW_STEP, Param, Transform
 
 LK_PARAMS = (
-    Param("step", int, 4, minimum=1, maximum=64, help="grid spacing of the dense LK, px"),
+    Param("step", int, 0, minimum=0, maximum=64,
+          help="grid spacing of the dense LK, px (0: one point per 1/80 of the width, "
+               "at least 4; 8 px at 640 columns)"),
     Param("window", int, 15, minimum=3, maximum=101, help="LK window size, px"),
     Param("levels", int, 3, minimum=0, maximum=8, help="pyramid levels"),
     Param("smooth_px", float, 4.0, minimum=0.0, help="spatial smoothing of each flow field, px"),
@@ -22,8 +24,9 @@ class LucasKanade(Transform):
         textures, image3d, masks = load_sequence(inputs)
         neutral = choose_neutral(textures, masks, params)
         start, landmarks = first_annotation(inputs)
+        step = params["step"] or max(4, round(textures.shape[2] / 80))
         result = track_lk(list(textures), neutral, landmarks, landmarks_index=start,
-                          step=params["step"], window=params["window"], levels=params["levels"],
+                          step=step, window=params["window"], levels=params["levels"],
                           smooth_px=params["smooth_px"],
                           temporal_radius=params["temporal_radius"])
         return write_registration(inputs, outputs, result, textures, image3d, masks)

@@ -160,12 +160,22 @@ class OutputSink:
         self._store.finish_prefix(self._begin())
 
 
+def _one_thread_per_worker() -> None:
+    """In a worker process, keep OpenCV to one thread: the executor already
+    runs one task per core, and nested threads only contend."""
+    import multiprocessing
+    if multiprocessing.parent_process() is not None:
+        import cv2
+        cv2.setNumThreads(1)
+
+
 def execute_task(spec: TaskSpec) -> TaskResult:
     """Compute one sequence in this process (a worker or the coordinator)."""
     from ..store import Store
     from . import get_transform
 
     started = time.perf_counter()
+    _one_thread_per_worker()
     # A testing aid for fault tests (kill a run mid-way): a pause per task.
     time.sleep(float(os.environ.get("D3DFACS_TASK_DELAY_S", "0") or 0))
     try:
