@@ -144,6 +144,8 @@ def main(argv=None) -> int:
     print(f"\nread_obj first call: {cold:.2f} s with a cold numba cache (compile), "
           f"{warm:.3f} s with a warm cache")
     print(f"read_obj vertices and faces equal to trimesh's: {same}")
+    print("load average during the run: " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+          + f" on {os.cpu_count()} cores")
     return 0
 
 
