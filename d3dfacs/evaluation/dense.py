@@ -98,15 +98,21 @@ def sample_canonical(frame_mm: np.ndarray, frame_mask: np.ndarray,
         raise ParameterError(f"frame canonical image {np.shape(frame_mm)} and mask "
                              f"{np.shape(frame_mask)} do not match")
     frame_mask = np.asarray(frame_mask, bool)
-    values = np.where(frame_mask[..., None], frame_mm, 0).astype(np.float32)
+    # Channel by channel: numpy is slow at broadcasting over a last axis of 3.
+    values = np.empty(np.shape(frame_mm), np.float32)
+    for k in range(3):
+        values[..., k] = np.where(frame_mask, frame_mm[..., k], 0)
     # Renormalise by the covered weight so uncovered neighbours (stored as 0)
     # never pull a sample toward the origin; then demand full weight.
     weight = resample(frame_mask.astype(np.float32), warp)
     sampled = resample(values, warp)
     full = weight >= FULL_WEIGHT
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sampled = np.where(full[..., None], sampled / weight[..., None], np.nan)
-    return sampled.astype(np.float32), full
+    inverse = np.zeros_like(weight)
+    np.divide(1.0, weight, out=inverse, where=full)
+    inverse[~full] = np.nan
+    for k in range(3):
+        sampled[..., k] *= inverse
+    return sampled, full
 
 
 def dense_error_map(reference_mm: np.ndarray, reference_mask: np.ndarray,
@@ -138,8 +144,10 @@ def dense_error_map(reference_mm: np.ndarray, reference_mask: np.ndarray,
         raise ParameterError(f"dense_error_map: reference {np.shape(reference_mm)} / mask "
                              f"{reference_mask.shape} do not match the warp {warp.shape}")
     sampled, full = sample_canonical(frame_mm, frame_mask, warp)
-    error = np.linalg.norm(sampled - np.asarray(reference_mm, np.float32), axis=-1)
-    return np.where(reference_mask & full, error, np.nan).astype(np.float32)
+    squared = np.zeros(warp.shape[:2], np.float32)
+    for k in range(3):
+        squared += (sampled[..., k] - reference_mm[..., k]) ** 2
+    return np.where(reference_mask & full, np.sqrt(squared), np.nan).astype(np.float32)
 
 
 def error_stats(error_mm: np.ndarray, threshold_mm: float = THRESHOLD_MM) -> dict:
