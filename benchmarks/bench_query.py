@@ -103,7 +103,7 @@ def run(n: int, root: Path, repeats: int) -> list[dict]:
         "all_of 17+25": {
             "Store.sequences -> DataFrame": lambda: store.sequences(all_of="17+25"),
             "select_sequences -> Arrow": lambda: select_sequences(store, all_of="17+25"),
-            "DuckDB bitmask (store.sql)": lambda: store.sql(
+            "DuckDB bitmask (store.sql, cached)": lambda: store.sql(
                 f"SELECT * FROM sequences WHERE (au_mask_lo & {mask}::UBIGINT) = {mask}::UBIGINT"),
             "DuckDB bitmask (open connection)": lambda: connection.sql(
                 f"SELECT * FROM sequences WHERE (au_mask_lo & {mask}::UBIGINT) = {mask}::UBIGINT").to_arrow_table(),

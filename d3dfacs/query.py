@@ -282,13 +282,24 @@ def sql(store, query: str) -> pd.DataFrame:
     pandas.DataFrame
     """
     import duckdb
-    connection = connect(store)
+    connection = _cached_connection(store)
     try:
         return connection.execute(query).df()
     except duckdb.Error as error:
         raise ParameterError(f"SQL error: {error}") from None
-    finally:
-        connection.close()
+
+
+def _cached_connection(store):
+    # Views point at one catalogue version's files: reuse the connection
+    # while the store reads that version (opening one costs tens of ms).
+    cached = getattr(store, "_duckdb", None)
+    if cached is not None and cached[0] == store.catalog_version:
+        return cached[1]
+    if cached is not None:
+        cached[1].close()
+    connection = connect(store)
+    store._duckdb = (store.catalog_version, connection)
+    return connection
 
 
 def au_frequencies(store) -> pd.DataFrame:

@@ -117,6 +117,7 @@ class Store:
         self._cache: dict[tuple[str, str], pa.Table] = {}
         self._zarr_store = None
         self._zarr_root = None
+        self._duckdb = None  # (catalog_version, connection), see d3dfacs.query.sql
 
     # -- opening ----------------------------------------------------------
 
