@@ -19,7 +19,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..transforms.provenance import lineage
+    from ..materialise import lineage
     store = open_store(args)
     path = args.array
     if args.step:
@@ -31,7 +31,11 @@ def run(args) -> int:
         path = hit.iloc[0]["array_path"]
     for depth, entry in enumerate(lineage(store, path)):
         pad = "  " * depth
-        if entry["step"] == "raw":
+        if entry["step"] == "materialise":
+            print(f"{pad}materialised from {entry['parent']} (catalogue v"
+                  f"{entry['parent_catalog_version']}), stage {entry['stage']}, "
+                  f"query {entry['query']}, at {entry['created_at']}")
+        elif entry["step"] == "raw":
             state = "current" if entry.get("current") else "superseded by a re-ingest"
             print(f"{pad}raw  {entry['sequence_id']}  content {entry['fingerprint'][:16]} ({state})")
             for f in entry["files"]:

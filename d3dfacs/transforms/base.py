@@ -118,6 +118,12 @@ class Transform:
                 f"{self.name}: unknown parameter(s) {unknown}; known: {sorted(known)}")
         return {name: p.convert(given.get(name, p.default)) for name, p in known.items()}
 
+    def bind_params(self, store, params: Mapping[str, Any]) -> dict[str, Any]:
+        """Parameters with store-dependent defaults made explicit, before
+        fingerprinting (``register_global`` fills in its template), so an
+        output records exactly what it was computed from."""
+        return dict(params)
+
     def step_name(self, params: Mapping[str, Any]) -> str:
         """The ``derived.step`` its outputs are catalogued under.
 

@@ -46,6 +46,9 @@ class RegisterGlobal(Transform):
     def input_steps(self, params):
         return (RAW_STEP, RASTERISE_STEP, params["method"])
 
+    def bind_params(self, store, params):
+        return {**params, "template": params["template"] or default_template(store.table("sequences"))}
+
     def extra_inputs(self, store, sequence, params, derived):
         template = params["template"] or default_template(store.table("sequences"))
         key = (template, params["method"])

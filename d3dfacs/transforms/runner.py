@@ -398,7 +398,7 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
     from . import get_transform
 
     transform = get_transform(transform) if isinstance(transform, str) else transform
-    resolved = transform.resolve_params(params)
+    resolved = transform.bind_params(store, transform.resolve_params(params))
     if executor not in ("process", "serial"):
         raise ParameterError(f"unknown executor {executor!r}: serial or process "
                              "(or give scheduler= / dask_local= for Dask)")

@@ -66,6 +66,9 @@ class SampleMeshes(Transform):
     def input_steps(self, params):
         return (global_step(params["method"]),)
 
+    def bind_params(self, store, params):
+        return {**params, "template": params["template"] or default_template(store.table("sequences"))}
+
     def extra_inputs(self, store, sequence, params, derived):
         template = params["template"] or default_template(store.table("sequences"))
         key = (template, global_step(params["method"]))
