@@ -186,8 +186,11 @@ def _check_faces(faces: np.ndarray, n_vertices: int, label: str, where) -> None:
 
 
 def _check_vertices(vertices: np.ndarray, label: str, where) -> None:
-    if np.isfinite(vertices.sum()):  # one pass; the sum of finite values may
-        return                       # still overflow, then look closer
+    # One pass for the usual case; inf - inf or an overflowing sum of finite
+    # values fall through to the exact search.
+    with np.errstate(invalid="ignore", over="ignore"):
+        if np.isfinite(vertices.sum()):
+            return
     bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
     if len(bad):
         raise InputError(f"vertex {int(bad[0])} has a non-finite coordinate",
