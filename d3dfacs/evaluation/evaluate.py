@@ -22,7 +22,8 @@ from .report import headline, render_report, write_table
 from .sources import (METHOD_LABELS, check_methods, frame_canonical_mesh, frame_numbers,
                       has_groundtruth, missing_outputs, peak_position, select_sequences,
                       step_outputs)
-from .tracking import paper_scale, paper_table2, sequence_means, table2, tracking_errors
+from .tracking import (code_set, paper_scale, paper_table2, sequence_means, table2,
+                       tracking_errors)
 
 MODEL_PREFIX = "model_"
 
@@ -163,10 +164,9 @@ def _figure4_panels(store, sequence: Mapping, prefixes: Mapping[str, str], dense
 
 def _figure4_choice(sequences: pd.DataFrame, n: int) -> list[str]:
     """Up to ``n`` sequences for Figure 4, Table-2 combos (the paper's) first."""
-    from ..facs import as_combo
-    table2_sets = {frozenset(as_combo(c).numbers) for c in paper_table2()["sequence"]}
+    table2_sets = {code_set(c) for c in paper_table2()["sequence"]}
     in_table2 = [s for s, f in zip(sequences["sequence_id"], sequences["folder"])
-                 if frozenset(as_combo(f).numbers) in table2_sets]
+                 if code_set(f) in table2_sets]
     others = [s for s in sequences["sequence_id"] if s not in in_table2]
     return (in_table2 + others)[:n]
 

@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 import pandas as pd
 
-from ..errors import ParameterError, SchemaError
+from ..errors import FacsParseError, ParameterError, SchemaError
 from ..facs import as_combo
 from .sources import PAPER_ROWS, frame_numbers, peak_position
 
@@ -133,8 +133,12 @@ def paper_table2() -> pd.DataFrame:
     return table
 
 
-def _code_set(text: str) -> frozenset[int]:
-    return frozenset(as_combo(text).numbers)
+def code_set(text: str) -> frozenset[int] | None:
+    """The AU numbers of a folder or combo string; None when it does not parse."""
+    try:
+        return frozenset(as_combo(text).numbers)
+    except FacsParseError:
+        return None
 
 
 def table2(means: pd.DataFrame, reference: pd.DataFrame | None = None) -> pd.DataFrame:
@@ -164,9 +168,9 @@ def table2(means: pd.DataFrame, reference: pd.DataFrame | None = None) -> pd.Dat
                              values="mean_error_px_1024").reset_index()
     rows = []
     for ref in reference.itertuples():
-        codes = _code_set(ref.sequence)
+        codes = code_set(ref.sequence)
         for row in wide.itertuples():
-            if _code_set(row.folder) != codes:
+            if code_set(row.folder) != codes:
                 continue
             ours = {m: float(getattr(row, m)) if hasattr(row, m) else np.nan
                     for m in ("aam_tps", "lk", "lk_tps", "aam_flow")}
