@@ -911,7 +911,9 @@ def _commit(store: Store, batch: _Batch, subject_info: pd.DataFrame, view: pd.Da
         else catalogue.empty_table("ingest_errors"),
         "subjects": _subjects_table(subject_info, view),
     }
-    error_filter = pc.field("sequence_id").isin(sorted(set(touched) | set(batch.unchanged)))
+    # typed, so that an empty batch filters on an empty string set, not a null one
+    error_filter = pc.field("sequence_id").isin(
+        pa.array(sorted(set(touched) | set(batch.unchanged)), type=pa.string()))
     if batch.clear_global:
         error_filter = error_filter | pc.field("sequence_id").is_null()
     where = {"sequences": by_id, "frames": by_id, "au_codes": by_id, "annotations": by_id,

@@ -303,3 +303,13 @@ def test_info_reproduces_table1_on_paper_preset(tmp_path):
     assert [(int(p[0]), " ".join(p[1:-1]), int(p[-1])) for p in printed] == list(
         reference.itertuples(index=False, name=None))
     assert f"{'':>4s}  {'(all AUs)':24s} {1184:>5d}" in out
+
+
+@pytest.mark.parametrize("batch_size", [3, 6])
+def test_batches_that_divide_the_corpus_exactly(tiny_corpus, tmp_path, batch_size):
+    # the last batch then commits everything and the final commit is empty
+    report = ingest(tiny_corpus, tmp_path / f"store{batch_size}", workers=1, progress=False,
+                    batch_size=batch_size)
+    store = Store.open(tmp_path / f"store{batch_size}")
+    assert len(store.table("sequences")) == 6 and report.catalog_version is not None
+    assert len(store.table("frames")) == 60
