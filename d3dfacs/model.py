@@ -151,7 +151,11 @@ class LinearModel:
         rows = np.asarray(rows, dtype=np.float64)
         if rows.ndim != 2 or rows.shape[1] != self.dimension:
             raise ParameterError(f"rows must be (m, {self.dimension}), got {rows.shape}")
-        return (rows - self.mean) @ self.components.T.astype(np.float64, copy=False)
+        # The product runs in the components' precision (float32 for built
+        # models): converting k x d components on every call would cost more
+        # than the product, and float32 keeps ~1e-5 mm on faces.
+        centred = (rows - self.mean).astype(self.components.dtype, copy=False)
+        return (centred @ self.components.T).astype(np.float64)
 
     def reconstruct(self, b: np.ndarray) -> np.ndarray:
         """Eq. 3: ``x = mean + Pᵀ b``.
@@ -172,7 +176,8 @@ class LinearModel:
         b = np.atleast_2d(b)
         if b.shape[1] > self.n_components:
             raise ParameterError(f"b must be (m, k<= {self.n_components}), got {b.shape}")
-        x = self.mean + b @ self.components[:b.shape[1]].astype(np.float64, copy=False)
+        x = self.mean + (b.astype(self.components.dtype, copy=False)
+                         @ self.components[:b.shape[1]])
         return x[0] if single else x
 
 

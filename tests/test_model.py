@@ -103,11 +103,11 @@ def test_linear_model_project_reconstruct_round_trip():
     assert full.n_components == 12  # the planted rank, not n - 1
     b = full.project(x)
     np.testing.assert_allclose(full.reconstruct(b), x, atol=1e-3)
-    np.testing.assert_allclose(full.project(x[3]), b[3], atol=1e-9)
+    np.testing.assert_allclose(full.project(x[3]), b[3], atol=1e-4)  # float32 products
     assert full.variance_explained.sum() == pytest.approx(1.0, abs=1e-5)
     short = full.truncate(4)
     assert short.n_components == 4 and short.total_variance == full.total_variance
-    np.testing.assert_allclose(short.project(x), b[:, :4], atol=1e-9)
+    np.testing.assert_allclose(short.project(x), b[:, :4], atol=1e-4)
     with pytest.raises(ParameterError):
         full.truncate(13)
     with pytest.raises(ParameterError, match="length 60"):
