@@ -64,6 +64,49 @@ def _join(root: str, *parts: str) -> str:
     return f"{root}/{tail}" if root and tail else (root or tail)
 
 
+#: s3fs options the store sets unless the caller does. ``max_concurrency=1``:
+#: with s3fs's default (10) every whole-object GET is preceded by a HEAD to
+#: learn the size, for a parallel download that only starts above its 50 MB
+#: block size, and the store's objects are ~1 MiB chunks, so that HEAD was
+#: 40% of all requests of a transform on S3 (measured on the moto server).
+S3_DEFAULTS = {"max_concurrency": 1}
+
+
+def effective_storage_options(url: str, storage_options: Mapping | None) -> dict:
+    """``storage_options`` with the store's defaults for its protocol filled in."""
+    options = dict(storage_options or {})
+    protocol = str(url).split("://", 1)[0] if "://" in str(url) else ""
+    if protocol in ("s3", "s3a"):
+        for key, value in S3_DEFAULTS.items():
+            options.setdefault(key, value)
+    return options
+
+
+def check_relative_path(path: str, what: str, source: str = "") -> str:
+    """``path`` if it is a plain relative path inside the store, else raise.
+
+    Catalogue rows and manifests name arrays and tables by store-relative
+    paths; a tampered catalogue could name ``../../elsewhere`` or
+    ``/etc/passwd``. Those are refused, never followed.
+
+    Raises
+    ------
+    StoreError
+        For an empty path, an absolute path, a URL, a backslash, a NUL or a
+        ``.``/``..``/empty component.
+    """
+    where = f"{source}: " if source else ""
+    text = str(path)
+    parts = text.split("/")
+    bad = (not text or text.startswith("/") or "://" in text or "\\" in text or "\x00" in text
+           or (len(text) > 1 and text[1] == ":")
+           or any(part in ("", ".", "..") for part in parts))
+    if bad:
+        raise StoreError(f"{where}{what} {text!r} is not a relative path inside the store "
+                         "(absolute, '..', empty or odd components are refused)")
+    return text
+
+
 def default_chunks(shape: Sequence[int], dtype: np.dtype,
                    dimension_names: Sequence[str] = ()) -> tuple[int, ...]:
     """Chunk shape of the store's arrays: whole rows of the leading axis.
@@ -118,13 +161,16 @@ class Store:
         self._zarr_store = None
         self._zarr_root = None
         self._duckdb = None  # (catalog_version, connection), see d3dfacs.query.sql
+        # Metadata of arrays opened for reading: catalogued prefixes are
+        # immutable, and on object storage each open is a round trip.
+        self._arrays: dict[str, zarr.Array] = {}
 
     # -- opening ----------------------------------------------------------
 
     @staticmethod
     def _resolve(url: "str | os.PathLike", storage_options: Mapping | None):
         url = os.fspath(url)
-        fs, root = fsspec.core.url_to_fs(url, **dict(storage_options or {}))
+        fs, root = fsspec.core.url_to_fs(url, **effective_storage_options(url, storage_options))
         return url, fs, root
 
     @classmethod
@@ -241,7 +287,9 @@ class Store:
         return int(self._manifest["version"])
 
     def _table_file(self, manifest: Mapping, name: str) -> str:
-        return self._path("catalog", manifest["tables"][name]["path"])
+        relative = check_relative_path(manifest["tables"][name]["path"], f"table {name!r} path",
+                                       f"{self.url}/catalog manifest v{manifest.get('version')}")
+        return self._path("catalog", relative)
 
     def _check_table_schema(self, name: str) -> None:
         import pyarrow.parquet as pq
@@ -514,9 +562,9 @@ class Store:
         if self.is_local:
             os.makedirs(path, exist_ok=True) if not read_only else None
             return zarr.storage.LocalStore(path, read_only=read_only)
-        return zarr.storage.FsspecStore.from_url(self._url(path),
-                                                 storage_options=self.storage_options or None,
-                                                 read_only=read_only)
+        return zarr.storage.FsspecStore.from_url(
+            self._url(path), storage_options=effective_storage_options(self.url, self.storage_options)
+            or None, read_only=read_only)
 
     @property
     def zarr_root(self) -> zarr.Group:
@@ -530,13 +578,29 @@ class Store:
         return self._zarr_root
 
     def open_array(self, path: str) -> zarr.Array:
-        """The Zarr array at ``path`` (relative to ``zarr/``)."""
+        """The Zarr array at ``path`` (relative to ``zarr/``).
+
+        Array metadata is cached per ``Store`` object (visible prefixes are
+        never rewritten; :meth:`begin_prefix` drops the cache of the prefix
+        it erases).
+
+        Raises
+        ------
+        StoreError
+            No such array, a group there, or a path that is not a plain
+            relative path (``..``, absolute), which is never followed.
+        """
+        path = check_relative_path(str(path).rstrip("/"), "array path", self.url)
+        node = self._arrays.get(path)
+        if node is not None:
+            return node
         try:
-            node = self.zarr_root[path.strip("/")]
+            node = self.zarr_root[path]
         except KeyError:
             raise StoreError(f"{self.url}: no array {path!r} in zarr/") from None
         if not isinstance(node, zarr.Array):
             raise StoreError(f"{self.url}: {path!r} is a group, not an array")
+        self._arrays[path] = node
         return node
 
     def new_array_prefix(self, sequence_id: str, step: str, key: str) -> str:
@@ -562,8 +626,9 @@ class Store:
 
     def prefix_is_complete(self, prefix: str) -> bool:
         """Whether ``write_arrays`` finished writing ``prefix``."""
+        prefix = check_relative_path(prefix, "array prefix", self.url)
         try:
-            group = self.zarr_root[prefix.strip("/")]
+            group = self.zarr_root[prefix]
         except KeyError:
             return False
         return isinstance(group, zarr.Group) and bool(group.attrs.get("complete"))
@@ -577,14 +642,37 @@ class Store:
             If the current catalogue refers to ``prefix`` (it is visible).
         """
         self._require_writable()
-        prefix = prefix.strip("/")
+        prefix = check_relative_path(prefix, "array prefix", self.url)
         visible = self.visible_prefixes()
         if any(prefix == p or prefix.startswith(p + "/") or p.startswith(prefix + "/")
                for p in visible):
             raise StoreError(f"{self.url}: refusing to write under {prefix!r}: the "
                              "catalogue refers to it; use a new prefix")
-        return zarr.open_group(self.zarr_root.store, path=prefix, mode="w", attributes={
+        for path in [p for p in self._arrays if p == prefix or p.startswith(prefix + "/")]:
+            del self._arrays[path]
+        group = zarr.open_group(self.zarr_root.store, path=prefix, mode="w", attributes={
             "created_at": _now().isoformat(), "complete": False, **dict(attrs or {})})
+        return self._rooted_group(prefix, group)
+
+    def _prefix_store(self, prefix: str):
+        """A zarr store rooted at ``zarr/<prefix>``.
+
+        Zarr writes the metadata of every missing parent group when it
+        creates an array, checking each level with a HEAD on object storage
+        (6 levels down to an array of a prefix). Arrays created through a
+        store rooted at their prefix check only the levels inside it.
+        """
+        root_store = self.zarr_root.store
+        if self.is_local:
+            return zarr.storage.LocalStore(self._path("zarr", prefix), read_only=False)
+        return zarr.storage.FsspecStore(root_store.fs, read_only=False,
+                                        path=_join(root_store.path, prefix))
+
+    def _rooted_group(self, prefix: str, group: zarr.Group) -> zarr.Group:
+        from zarr.core.group import AsyncGroup
+        from zarr.storage import StorePath
+        return zarr.Group(AsyncGroup(metadata=group.metadata,
+                                     store_path=StorePath(self._prefix_store(prefix), "")))
 
     def create_array(self, group: zarr.Group, name: str, shape: Sequence[int], dtype: Any,
                      dimension_names: Sequence[str], attrs: Mapping | None = None,
@@ -596,10 +684,11 @@ class Store:
             raise ParameterError(f"{name}: {len(dimension_names)} dimension names for "
                                  f"{len(shape)} dimensions")
         chunks = tuple(chunks) if chunks is not None else default_chunks(shape, dtype, dimension_names)
+        # The prefix is fresh (begin_prefix erased it): no delete-first.
         return group.create_array(name, shape=tuple(int(s) for s in shape), dtype=dtype,
                                   chunks=chunks, compressors=default_compressor(dtype, dimension_names),
                                   dimension_names=tuple(dimension_names),
-                                  attributes=dict(attrs or {}), fill_value=0, overwrite=True)
+                                  attributes=dict(attrs or {}), fill_value=0, overwrite=False)
 
     def finish_prefix(self, group: zarr.Group) -> None:
         """Mark a prefix complete (after its last array is written)."""
@@ -646,7 +735,8 @@ class Store:
         import zarr.api.asynchronous as zarr_async
         from zarr.core.sync import sync
         self._require_writable()
-        zarr_store = self.zarr_root.store
+        prefix = check_relative_path(prefix, "array prefix", self.url)
+        zarr_store = self._prefix_store(prefix)
         specs = []
         for name, (data, dimension_names, array_attrs) in arrays.items():
             data = np.ascontiguousarray(data)
@@ -655,7 +745,7 @@ class Store:
                                      f"{data.ndim} dimensions")
             chunk = (chunks or {}).get(name)
             specs.append(dict(
-                name=_join(prefix.strip("/"), name), shape=data.shape, dtype=data.dtype,
+                name=name, shape=data.shape, dtype=data.dtype,
                 chunks=tuple(chunk) if chunk is not None else default_chunks(
                     data.shape, data.dtype, dimension_names),
                 compressors=default_compressor(data.dtype, dimension_names),
@@ -664,7 +754,9 @@ class Store:
 
         async def write_one(spec):
             data = spec.pop("data")
-            array = await zarr_async.create_array(zarr_store, overwrite=True, **spec)
+            # begin_prefix erased the prefix; overwrite=True would list and
+            # delete first (3 round trips per array on object storage).
+            array = await zarr_async.create_array(zarr_store, overwrite=False, **spec)
             if data.size:
                 await array.setitem(Ellipsis, data)
 
