@@ -182,7 +182,7 @@ class ErrorHistogram:
     """
 
     bin_mm: float = 0.005
-    range_mm: float = 64.0
+    range_mm: float = 400.0
     counts: np.ndarray = field(default=None)
     n: int = 0
     total_mm: float = 0.0
