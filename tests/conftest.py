@@ -68,4 +68,7 @@ def pipeline_store(pipeline_corpus, tmp_path_factory):
     for step in PIPELINE_STEPS:
         report = run(store, step, workers=2, progress=False)
         assert not report.failed, (step, report.failed)
+    for step in ("register_global", "sample_meshes"):      # LK's meshes, to compare
+        report = run(store, step, params={"method": "lk"}, workers=2, progress=False)
+        assert not report.failed, (step, report.failed)
     return Store.open(url)

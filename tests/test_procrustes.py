@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from d3dfacs.errors import ParameterError
 from d3dfacs.procrustes import (align_batch, align_rigid, apply_pose, generalised_procrustes,
-                                remove_pose, rotation_angle_deg)
+                                remove_pose, robust_procrustes, rotation_angle_deg)
 
 
 def face_surface(rows=30, cols=40):
@@ -189,3 +189,27 @@ def test_bad_input_raises_parameter_error():
         generalised_procrustes(np.zeros((0, 10, 3), dtype=np.float32))
     with pytest.raises(ParameterError, match="max_iter"):
         generalised_procrustes(np.zeros((2, 10, 3)), max_iter=0)
+
+
+def test_robust_gpa_is_not_fooled_by_a_jaw_drop():
+    # a strong jaw drop in half the frames biases a plain rigid fit; fitting on
+    # the most rigid vertices recovers the planted head rotation better
+    rng = np.random.default_rng(4)
+    base = face_surface()
+    jaw = deformation_fields(base)[0] * 2.5
+    shapes = base + rng.uniform(0, 1, (40, 1, 1)) * jaw
+    raw, R, _ = posed(shapes, rng, angle_sd=0.05, shift_mm=5.0)
+
+    def rotation_error_deg(result):
+        rel = result.poses[:, :3, :3] @ result.poses[0, :3, :3].T
+        rel_true = R @ R[0].T
+        return rotation_angle_deg(np.transpose(rel, (0, 2, 1)) @ rel_true).max()
+
+    plain = generalised_procrustes(raw)
+    robust, weights = robust_procrustes(raw, rigid_fraction=0.3)
+    assert rotation_error_deg(robust) < 0.5 * rotation_error_deg(plain)
+    assert weights.sum() == pytest.approx(0.3 * len(base), abs=2)
+    moving = np.linalg.norm(jaw, axis=1)
+    assert moving[weights > 0].max() < 0.25 * moving.max()  # the jaw core carries no pose
+    with pytest.raises(ParameterError):
+        robust_procrustes(raw, rigid_fraction=0)

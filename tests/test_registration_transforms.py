@@ -82,7 +82,7 @@ def tiny_broken(tiny_corpus, tmp_path):
     shutil.rmtree(raw / "annotations" / "Joe" / "4")
     frames = sorted((raw / "Eva" / "20").glob("*.bmp"))
     noise = np.random.default_rng(0).integers(0, 256, (128, 160, 3), dtype=np.uint8)
-    write_bmp(frames[5], noise)
+    write_bmp(frames[3], noise)          # not an annotated frame (those are 0, 5, 9)
     url = tmp_path / "store"
     ingest(raw, url, with_groundtruth=True, workers=1, progress=False)
     store = Store.open(url, mode="r+")
@@ -99,7 +99,7 @@ def test_missing_annotations_skip_aam_and_divergence_is_flagged(tiny_broken):
     converged = _outputs(tiny_broken.refresh(), "aam_tps", "converged")["Eva/20"]
     reinitialised = _outputs(tiny_broken, "aam_tps", "reinitialised")["Eva/20"]
     errors = _outputs(tiny_broken, "aam_tps", "landmark_error_px")["Eva/20"]
-    assert (not converged[5]) or reinitialised[5]
+    assert (not converged[3]) or reinitialised[3]
     assert errors[7:].mean() < 2.0
     # the flow methods need no annotations
     lk = run(tiny_broken, "lk", executor="serial", progress=False, where={"subject": "Joe"})

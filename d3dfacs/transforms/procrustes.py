@@ -1,13 +1,16 @@
 """Step 5, ``procrustes``: generalised Procrustes analysis over every
 registered frame of the selection, removing head pose (rigid by default,
-similarity optional). Per sequence it stores the aligned meshes, the pose
+similarity optional). Beyond the paper, the fit is robust: vertices that
+deform (the jaw, the mouth) are left out of the pose fit so that expression
+is not mistaken for head rotation (``rigid_fraction``; see
+:func:`d3dfacs.procrustes.robust_procrustes`). Per sequence it stores the aligned meshes, the pose
 removed from each frame and the RMS residual in mm before and after; for the
 selection, the Procrustes mean shape."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..procrustes import generalised_procrustes, remove_pose
+from ..procrustes import remove_pose, robust_procrustes
 from .base import AggregateTransform, OutputSpec, Param
 from .register_global import METHODS
 from .sample_meshes import meshes_step
@@ -36,8 +39,9 @@ class Procrustes(AggregateTransform):
     def compute_all(self, store, inputs, outputs, group, params):
         step = meshes_step(params["method"])
         meshes = [i.array(step, "vertices_mm") for i in inputs]
-        gpa = generalised_procrustes(_concatenated_blocks(meshes), scaling=params["scaling"],
-                                     max_iter=params["max_iter"])
+        gpa, weights = robust_procrustes(_concatenated_blocks(meshes), scaling=params["scaling"],
+                                         max_iter=params["max_iter"],
+                                         rigid_fraction=params["rigid_fraction"])
         summaries, start = [], 0
         for source, sink, array in zip(inputs, outputs, meshes):
             n = array.shape[0]
@@ -57,6 +61,8 @@ class Procrustes(AggregateTransform):
             start += n
         group.create_array("mean_mm", data=gpa.mean_mm.astype(np.float32),
                            dimension_names=("vertex", "xyz"), chunks=gpa.mean_mm.shape)
+        group.create_array("vertex_weight", data=weights.astype(np.float32),
+                           dimension_names=("vertex",), chunks=weights.shape)
         overall = {"n_frames": int(start), "n_iterations": int(gpa.n_iterations),
                    "converged": bool(gpa.converged),
                    "rms_before_mm": float(np.mean(gpa.rms_before_mm)),
@@ -79,6 +85,8 @@ TRANSFORM = Procrustes(
         Param("method", str, "aam_tps", choices=METHODS, help="whose registered meshes"),
         Param("scaling", bool, False, help="similarity (with scale) instead of rigid"),
         Param("max_iter", int, 20, minimum=1, maximum=200),
+        Param("rigid_fraction", float, 0.3, minimum=0.01, maximum=1.0,
+              help="fit the pose on this share of the most rigid vertices (1: plain GPA)"),
     ),
     writes=(
         OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", _frames),

@@ -30,7 +30,7 @@ def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
     Returns
     -------
     grid_px : (n, 2) int32
-        ``(x, y)`` pixel of each vertex.
+        ``(x, y)`` pixel of each vertex (every vertex belongs to a face).
     faces : (f, 3) int32
         Two triangles per grid cell whose four corners are all vertices,
         counter-clockwise in the image (x right, y down) seen from the camera.
@@ -48,8 +48,10 @@ def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
     c, d = index[1:, :-1], index[1:, 1:]
     full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
     faces = np.concatenate([np.stack([a[full], c[full], b[full]], 1),
-                            np.stack([b[full], c[full], d[full]], 1)]).astype(np.int32)
-    return grid_px, faces
+                            np.stack([b[full], c[full], d[full]], 1)])
+    # keep only vertices some face uses: isolated points make no surface
+    used, faces = np.unique(faces, return_inverse=True)
+    return grid_px[used], faces.reshape(-1, 3).astype(np.int32)
 
 
 def nearest_fill_indices(mask: np.ndarray) -> np.ndarray:
