@@ -16,6 +16,7 @@ class DemoResult:
     raw_dir: Path
     store_url: str
     timings_s: dict[str, float] = field(default_factory=dict)
+    splits_dir: Path | None = None
     reports: dict[str, object] = field(default_factory=dict)
 
 
@@ -43,7 +44,9 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     synth_overrides
         Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``, ...).
     """
+    from .baseline import run_baseline
     from .ingest import ingest
+    from .splits import make_splits
     from .store import Store
     from .synth import generate_corpus
     from .transforms import run
@@ -61,4 +64,9 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         report = _timed(result, step, run, store, step, workers=workers, progress=progress)
         print(report.summary_line())
         result.reports[step] = report
+    result.splits_dir = out_dir / "splits_kfold3"
+    result.reports["splits"] = _timed(
+        result, "splits (kfold:3)", make_splits, store.refresh(), "kfold:3",
+        out=result.splits_dir, features="model:default@neutral", frames="apex:2")
+    result.reports["baseline"] = _timed(result, "baseline", run_baseline, result.splits_dir)
     return result

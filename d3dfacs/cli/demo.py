@@ -36,6 +36,12 @@ def run(args) -> int:
     table = status(store)
     print(table.pivot_table(index="step", columns="state", values="sequence_id",
                             aggfunc="count", fill_value=0).to_string())
+    from ..baseline import format_table
+    print(f"\nAU recognition baseline (logistic regression on model parameters, "
+          f"kfold:3 splits in {result.splits_dir}):")
+    print(format_table(result.reports["baseline"]))
+    print("\ntime per stage:")
     for label, seconds in result.timings_s.items():
         print(f"  {label:<20} {seconds:7.1f} s")
+    print(f"  {'total':<20} {sum(result.timings_s.values()):7.1f} s")
     return 0
