@@ -294,7 +294,7 @@ def test_cli_prints_the_report_path_the_headline_and_what_is_missing(corpus, tmp
                  "--frame-step", "6", "--figure4", "0", "--quiet"])
     out = capsys.readouterr().out
     assert code == 0
-    assert f"report: {tmp_path / 'r' / 'report.md'}" in out
+    assert f"report: {tmp_path / 'r' / 'report.md'}  (" in out
     assert "landmark error (px @1024)" in out and "AAM-TPS" in out and "LK+TPS" not in out
     assert "missing (not evaluated; use --compute): model_absent x1" in out
     frames = pd.read_csv(tmp_path / "r" / "dense_per_frame.csv")

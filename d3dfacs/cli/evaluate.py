@@ -50,7 +50,8 @@ def run(args) -> int:
                       executor="serial" if args.workers <= 1 else "process",
                       workers=max(1, args.workers), progress=not args.quiet)
     head = result.headline.rename(columns=HEADLINE_HEADERS)
-    print(f"report: {result.report_path}")
+    timings = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings_s.items())
+    print(f"report: {result.report_path}  ({timings})")
     print(head.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     if len(result.missing):
         counts = result.missing.groupby("step")["sequence_id"].count()
