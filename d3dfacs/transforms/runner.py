@@ -116,6 +116,14 @@ class SequenceInputs:
         return True
 
 
+def _derived_compressor():
+    """Blosc-LZ4 with byte shuffle: derived arrays are rewritten whenever a
+    parameter changes, so write speed matters more than the last 20% of size
+    (the raw arrays use zstd; see schemas/store.md)."""
+    from zarr.codecs import BloscCodec
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+
+
 class OutputSink:
     """Creates a task's output arrays under its fingerprinted prefix.
 
@@ -148,6 +156,7 @@ class OutputSink:
         kwargs.update(overrides)
         kwargs.setdefault("dimension_names", out.dimension_names)
         kwargs.setdefault("fill_value", 0)
+        kwargs.setdefault("compressors", _derived_compressor())
         array = self._begin().create_array(name, shape=tuple(int(s) for s in shape),
                                            dtype=out.dtype, overwrite=True, **kwargs)
         array.attrs.update({"step": self._transform.name, "units": out.units,
