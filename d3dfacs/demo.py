@@ -45,6 +45,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``, ...).
     """
     from .baseline import run_baseline
+    from .evaluation import evaluate
     from .ingest import ingest
     from .splits import make_splits
     from .store import Store
@@ -64,6 +65,9 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         report = _timed(result, step, run, store, step, workers=workers, progress=progress)
         print(report.summary_line())
         result.reports[step] = report
+    result.reports["evaluate"] = _timed(
+        result, "evaluate", evaluate, store.refresh(), out=out_dir / "report",
+        model="default", frame_step=2, progress=progress)
     result.splits_dir = out_dir / "splits_kfold3"
     result.reports["splits"] = _timed(
         result, "splits (kfold:3)", make_splits, store.refresh(), "kfold:3",

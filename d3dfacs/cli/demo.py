@@ -37,6 +37,11 @@ def run(args) -> int:
     print(table.pivot_table(index="step", columns="state", values="sequence_id",
                             aggfunc="count", fill_value=0).to_string())
     from ..baseline import format_table
+    from ..evaluation.report import HEADLINE_HEADERS
+    evaluation = result.reports["evaluate"]
+    print(f"\nevaluation report: {evaluation.report_path}")
+    print(evaluation.headline.rename(columns=HEADLINE_HEADERS).to_string(
+        index=False, float_format=lambda v: f"{v:.3f}"))
     print(f"\nAU recognition baseline (logistic regression on model parameters, "
           f"kfold:3 splits in {result.splits_dir}):")
     print(format_table(result.reports["baseline"]))
