@@ -84,7 +84,8 @@ class SampleMeshes(Transform):
         template = inputs.spec.input_prefixes["template"]
         t_neutral = int(store.open_array(f"{template}/neutral_index")[0])
         template_mask = store.open_array(f"{template}/mask")[t_neutral]
-        grid_px, faces = grid_topology(template_mask, params["step_px"], params["margin_px"])
+        margin = params["margin_px"] or max(2, template_mask.shape[0] // 48)
+        grid_px, faces = grid_topology(template_mask, params["step_px"], margin)
         if len(grid_px) < 3:
             raise ParameterError(f"step_px={params['step_px']} leaves {len(grid_px)} vertices")
         step = global_step(params["method"])
@@ -126,8 +127,9 @@ TRANSFORM = SampleMeshes(
     params=(
         Param("method", str, "aam_tps", choices=METHODS, help="whose registration to sample"),
         Param("step_px", int, 2, minimum=1, maximum=64, help="grid spacing in template pixels"),
-        Param("margin_px", int, 2, minimum=0, maximum=64,
-              help="erode the template's coverage by this much first"),
+        Param("margin_px", int, 0, minimum=0, maximum=128,
+              help="erode the template's coverage by this much first (0: 1/48 of the "
+                   "rows, at least 2; the scan's edge moves from frame to frame)"),
         Param("template", str, "", help="template sequence id (as register_global's)"),
     ),
     writes=(
