@@ -7,7 +7,7 @@ HELP = "Run the main job on a synthetic corpus: synth, ingest, the pipeline step
 EXAMPLES = """
   d3dfacs demo                          # small preset into ./d3dfacs-demo
   d3dfacs demo --out /tmp/demo --preset tiny
-  d3dfacs demo --frames 12              # a shorter corpus
+  d3dfacs demo --frames 26              # the small preset's full sequences
 """
 
 
@@ -15,7 +15,9 @@ def configure(parser) -> None:
     parser.add_argument("--out", default="d3dfacs-demo", help="output folder (default ./d3dfacs-demo)")
     parser.add_argument("--preset", default="small", help="synthetic preset (default small)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--frames", type=int, default=None, help="frames per sequence")
+    parser.add_argument("--frames", type=int, default=18,
+                        help="frames per sequence (default 18, so the whole demo takes "
+                             "minutes on 2 cores; the small preset itself has 26)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
