@@ -348,6 +348,7 @@ class Store:
 
     def _version_numbers(self) -> list[int]:
         versions = []
+        self.fs.invalidate_cache(self._path("catalog"))  # s3fs caches listings
         for path in self.fs.ls(self._path("catalog"), detail=False):
             name = path.rstrip("/").rsplit("/", 1)[-1]
             if len(name) == 7 and name[0] == "v" and name[1:].isdigit():
@@ -499,8 +500,10 @@ class Store:
         :class:`StoreError` naming the holder. A lock left by a dead process
         on this host (its pid is gone) is stale and is taken over.
 
-        On object storage the lock is advisory (write, then read back the
-        token); local disk uses an exclusive create.
+        Local disk uses an exclusive create (``O_EXCL``); object storage a
+        conditional PUT (``If-None-Match: *``, through s3fs's ``"xb"``
+        mode), which S3 and moto honour; a filesystem without exclusive
+        create falls back to an advisory lock (write, read back the token).
         """
         holder = {"host": socket.gethostname(), "pid": os.getpid(),
                   "command": " ".join(sys.argv)[:500], "time": _now().isoformat(),
@@ -540,6 +543,17 @@ class Store:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
             return True
+        try:
+            # An exclusive create: s3fs sends PUT with If-None-Match: *, which
+            # S3 (since 2024) and moto refuse with 412 when the key exists.
+            with self.fs.open(path, "xb") as f:
+                f.write(data)
+            return True
+        except FileExistsError:
+            return False
+        except (NotImplementedError, ValueError, TypeError):
+            pass  # a filesystem without exclusive create: advisory lock
+        self.fs.invalidate_cache(path)
         if self.fs.exists(path):
             return False
         self._put(path, data)
@@ -665,8 +679,8 @@ class Store:
         root_store = self.zarr_root.store
         if self.is_local:
             return zarr.storage.LocalStore(self._path("zarr", prefix), read_only=False)
-        return zarr.storage.FsspecStore(root_store.fs, read_only=False,
-                                        path=_join(root_store.path, prefix))
+        return _FreshPrefixStore(root_store.fs, read_only=False,
+                                 path=_join(root_store.path, prefix))
 
     def _rooted_group(self, prefix: str, group: zarr.Group) -> zarr.Group:
         from zarr.core.group import AsyncGroup
@@ -868,6 +882,31 @@ class Store:
         """Run DuckDB SQL over the current tables; see :func:`d3dfacs.query.sql`."""
         from . import query as _query
         return _query.sql(self, query)
+
+
+class _FreshPrefixStore(zarr.storage.FsspecStore):
+    """A zarr store over a prefix that :meth:`Store.begin_prefix` just erased.
+
+    ``create_array(..., overwrite=True)`` first deletes whatever is at the
+    array's path: on object storage a listing and two HEADs per array, for
+    nothing, since the prefix is empty but for what this object wrote. So
+    ``delete_dir`` only goes to storage for paths this object wrote under.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._written: set[str] = set()
+
+    async def set(self, key, value, byte_range=None):
+        self._written.add(key)
+        if byte_range is None:
+            return await super().set(key, value)
+        return await super().set(key, value, byte_range)
+
+    async def delete_dir(self, prefix: str) -> None:
+        base = prefix.rstrip("/")
+        if not base or any(k == base or k.startswith(base + "/") for k in self._written):
+            await super().delete_dir(prefix)
 
 
 def _is_stale(holder: Mapping) -> bool:

@@ -24,15 +24,42 @@ def parse_key_values(items: list[str], what: str) -> dict[str, str]:
 
 
 def storage_options(args) -> dict | None:
-    options = parse_key_values(getattr(args, "storage_option", []), "--storage-option")
-    return _s3_client_options(options) if options else None
+    """The ``--storage-option`` arguments as fsspec ``storage_options``.
+
+    Values are JSON where they parse as JSON (``true``, ``false``, ``null``,
+    numbers, ``{...}``), else strings, so ``use_listings_cache=false`` is
+    ``False``, not the (true) string ``"false"``. A dotted key sets a nested
+    option: ``client_kwargs.region_name=eu-west-1``.
+    """
+    items = parse_key_values(getattr(args, "storage_option", []), "--storage-option")
+    if not items:
+        return None
+    options: dict = {}
+    for key, text in items.items():
+        target = options
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = target.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ParameterError(f"--storage-option {key}: {part!r} is already a value")
+            target = node
+        target[leaf] = _option_value(text)
+    return _s3_client_options(options)
+
+
+def _option_value(text: str):
+    import json
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def _s3_client_options(options: dict) -> dict:
     # s3fs takes the endpoint inside client_kwargs; accept it at top level too.
     endpoint = options.pop("endpoint_url", None)
     if endpoint:
-        options.setdefault("client_kwargs", {})["endpoint_url"] = endpoint
+        options.setdefault("client_kwargs", {})["endpoint_url"] = str(endpoint)
     return options
 
 
