@@ -403,6 +403,23 @@ def _match_photometry(image: np.ndarray, reference: np.ndarray, valid: np.ndarra
     return np.clip((image - a.mean()) * gain + b.mean(), 0, 255)
 
 
+def _farneback(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Farneback flow from ``a`` to ``b``; at half resolution from 256 rows up.
+
+    The residual flow is smoothed over several pixels afterwards, so the
+    half-resolution field loses nothing that is kept, at a quarter of the cost.
+    """
+    rows, cols = a.shape[:2]
+    half = rows >= 256
+    if half:
+        a, b = cv2.pyrDown(a), cv2.pyrDown(b)
+    flow = cv2.calcOpticalFlowFarneback(a, b, None, pyr_scale=0.5, levels=3, winsize=15,
+                                        iterations=3, poly_n=5, poly_sigma=1.1, flags=0)
+    if not half:
+        return flow
+    return 2.0 * cv2.resize(flow, (cols, rows), interpolation=cv2.INTER_LINEAR)
+
+
 def residual_flow(neutral: np.ndarray, registered: np.ndarray, valid: np.ndarray, *,
                   smooth_px: float = 6.0, max_px: float = 3.0) -> np.ndarray:
     """Smoothed, clamped Farneback flow from ``registered`` to ``neutral``.
@@ -415,9 +432,7 @@ def residual_flow(neutral: np.ndarray, registered: np.ndarray, valid: np.ndarray
     """
     a = to_gray_u8(neutral).astype(np.float32)
     b = _match_photometry(to_gray_u8(registered).astype(np.float32), a, valid)
-    flow = cv2.calcOpticalFlowFarneback(a.astype(np.uint8), b.astype(np.uint8), None,
-                                        pyr_scale=0.5, levels=3, winsize=15, iterations=3,
-                                        poly_n=5, poly_sigma=1.1, flags=0)
+    flow = _farneback(a.astype(np.uint8), b.astype(np.uint8))
     weight = valid.astype(np.float32)
     sigma = max(smooth_px, 0.5)
     num = cv2.GaussianBlur(flow * weight[..., None], (0, 0), sigma)
