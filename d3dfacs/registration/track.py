@@ -158,11 +158,14 @@ def track_lk(frames, neutral_index: int = 0, initial_landmarks: np.ndarray | Non
     return _finish(frames, neutral_index, warps, landmarks, "lk")
 
 
-def _track_sequence(frames, start_index: int, points: np.ndarray, **lk):
+def _track_sequence(frames, start_index: int, points: np.ndarray, *,
+                    fb_max_px: float | None = None, **lk):
     """Track points frame to frame outward from ``start_index``.
 
     Returns positions (n_frames, n, 2) and a valid mask (n_frames, n):
-    a point lost once stays lost further from the start.
+    a point lost once stays lost further from the start. With
+    ``fb_max_px``, a point whose backward track misses its start by more
+    than that is lost too.
     """
     n = len(frames)
     positions = np.empty((n,) + points.shape, np.float32)
@@ -174,6 +177,12 @@ def _track_sequence(frames, start_index: int, points: np.ndarray, **lk):
         while 0 <= i < n:
             prev = i - direction
             moved, found = track_points(frames[prev], frames[i], positions[prev], **lk)
+            if fb_max_px is not None:
+                # forward-backward check: a point that does not track back to
+                # where it came from has slipped, and stays lost
+                back, found_back = track_points(frames[i], frames[prev], moved, **lk)
+                found &= found_back & (np.linalg.norm(back - positions[prev], axis=1)
+                                       <= fb_max_px)
             positions[i] = moved
             valid[i] = valid[prev] & found
             i += direction
@@ -195,7 +204,7 @@ def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray |
                  *, landmarks_index: int = 0, n_points: int = 150, mask: np.ndarray | None = None,
                  min_distance_px: float | None = None, window: int = 15, levels: int = 3,
                  min_eigenvalue: float = 1e-4, grid_step: int | None = None,
-                 smoothing: float = 0.0) -> TrackResult:
+                 smoothing: float = 0.0, fb_max_px: float | None = 1.0) -> TrackResult:
     """Sparse LK tracking regularised by a thin-plate spline.
 
     Up to ``n_points`` well-textured points (Shi-Tomasi corners, at least
@@ -240,7 +249,7 @@ def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray |
         points = np.concatenate([points, landmarks[neutral_index]])
     if len(points) < 3:
         raise ParameterError("lk_tps found fewer than 3 trackable points in the neutral frame")
-    positions, valid = _track_sequence(frames, neutral_index, points, **lk)
+    positions, valid = _track_sequence(frames, neutral_index, points, fb_max_px=fb_max_px, **lk)
     warps = np.empty((n,) + shape + (2,), np.float32)
     for i in range(n):
         keep = valid[i]
