@@ -54,6 +54,13 @@ def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
     return grid_px[used], faces.reshape(-1, 3).astype(np.int32)
 
 
+def grid_step_for(template_mask: np.ndarray, margin_px: int, n_vertices: int) -> int:
+    """The grid spacing (px) that gives about ``n_vertices`` inside the mask."""
+    inside = ndimage.binary_erosion(template_mask, iterations=margin_px).sum() if margin_px \
+        else template_mask.sum()
+    return max(1, int(round(np.sqrt(inside / max(n_vertices, 1)))))
+
+
 def nearest_fill_indices(mask: np.ndarray) -> np.ndarray:
     """For every pixel, the (row, col) of the nearest pixel where ``mask`` is set."""
     if not mask.any():
@@ -85,7 +92,8 @@ class SampleMeshes(Transform):
         t_neutral = int(store.open_array(f"{template}/neutral_index")[0])
         template_mask = store.open_array(f"{template}/mask")[t_neutral]
         margin = params["margin_px"] or max(2, template_mask.shape[0] // 48)
-        grid_px, faces = grid_topology(template_mask, params["step_px"], margin)
+        step_px = params["step_px"] or grid_step_for(template_mask, margin, params["n_vertices"])
+        grid_px, faces = grid_topology(template_mask, step_px, margin)
         if len(grid_px) < 3:
             raise ParameterError(f"step_px={params['step_px']} leaves {len(grid_px)} vertices")
         step = global_step(params["method"])
@@ -126,7 +134,11 @@ TRANSFORM = SampleMeshes(
     description="Sample the globally registered UV space into meshes of one topology (mm).",
     params=(
         Param("method", str, "aam_tps", choices=METHODS, help="whose registration to sample"),
-        Param("step_px", int, 2, minimum=1, maximum=64, help="grid spacing in template pixels"),
+        Param("n_vertices", int, 20000, minimum=100, maximum=2_000_000,
+              help="about how many vertices the meshes get (sets the grid spacing; "
+                   "30000 at 1024x1280 gives the paper's density)"),
+        Param("step_px", int, 0, minimum=0, maximum=64,
+              help="grid spacing in template pixels (0: from n_vertices)"),
         Param("margin_px", int, 0, minimum=0, maximum=128,
               help="erode the template's coverage by this much first (0: 1/48 of the "
                    "rows, at least 2; the scan's edge moves from frame to frame)"),
