@@ -218,17 +218,43 @@ def _match(pattern: re.Pattern, name: str) -> tuple[int, str] | None:
     return frame, ext.lower()
 
 
-def _files_by_frame(folder: Path, pattern: re.Pattern, exts: set[str]) -> tuple[dict, list]:
-    """``{ext: {frame: path}}`` of the files of one folder, and duplicate clashes."""
+def escapes(path: Path, raw: Path) -> Path | None:
+    """Where ``path`` really is, if that is outside the RAW tree ``raw``
+    (through a symlink, ``..`` or an absolute path), else ``None``."""
+    try:
+        real = Path(os.path.realpath(path))
+        real.relative_to(os.path.realpath(raw))
+    except ValueError:
+        return real
+    return None
+
+
+def _files_by_frame(folder: Path, pattern: re.Pattern, exts: set[str],
+                    raw: Path | None = None, escaped: list | None = None) -> tuple[dict, list]:
+    """``{ext: {frame: path}}`` of the files of one folder, and duplicate clashes.
+
+    With ``raw``, matching files that resolve outside it (symlinks out of
+    the tree) are left out and appended to ``escaped`` as ``(path, target)``.
+    """
     found: dict[str, dict[int, Path]] = {ext: {} for ext in exts}
     clashes = []
     if not folder.is_dir():
         return found, clashes
+    if raw is not None and escapes(folder, raw) is not None:
+        if escaped is not None:
+            escaped.append((folder, escapes(folder, raw)))
+        return found, clashes
     for path in sorted(folder.iterdir()):
-        if not path.is_file():
-            continue
         matched = _match(pattern, path.name)
         if matched is None or matched[1] not in exts:
+            continue
+        if raw is not None:
+            target = escapes(path, raw)
+            if target is not None:
+                if escaped is not None:
+                    escaped.append((path, target))
+                continue
+        if not path.is_file():
             continue
         frame, ext = matched
         if frame in found[ext]:
@@ -247,7 +273,11 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
     """
     path = raw / "subjects.csv"
     errors: list[dict] = []
-    if path.exists():
+    linked_out = escapes(path, raw) if path.exists() else None
+    if linked_out is not None:
+        errors.append(_error_row(f"links outside the RAW tree (to {linked_out}); not read, "
+                                 "using the packaged table", "subjects", path="subjects.csv"))
+    if path.exists() and linked_out is None:
         source, text = "subjects.csv", path.read_text(encoding="utf-8", errors="replace")
     else:
         source = "d3dfacs.catalog/d3dfacs_subjects.csv"
@@ -288,6 +318,9 @@ def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
     path = raw / "facs_coding.csv"
     if not path.exists():
         return {}, [], {}
+    if escapes(path, raw) is not None:
+        return {}, [_error_row(f"links outside the RAW tree (to {escapes(path, raw)}); not read",
+                               "coding_sheet", path="facs_coding.csv")], {}
     from .io.coding_sheet import read_coding_sheet
     table, problems = read_coding_sheet(path)
     coded = {}
@@ -356,6 +389,11 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
     known_subjects = set(subjects["subject"])
     for subject_dir in subject_dirs:
         subject = subject_dir.name
+        target = escapes(subject_dir, raw)
+        if target is not None:  # never list, let alone read, what is outside RAW
+            errors.append(_error_row(f"subject folder links outside the RAW tree (to {target}); "
+                                     "skipped", "layout", path=subject))
+            continue
         if subject not in known_subjects:
             errors.append(_error_row(f"subject {subject!r} is not in the subject table",
                                      "subjects", path=subject, severity="warning"))
@@ -364,13 +402,21 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
             sequence_id = f"{subject}/{folder}"
             seen.add((subject, folder))
             problems: list[dict] = []
+            target = escapes(folder_dir, raw)
+            if target is not None:
+                errors.append(_error_row(f"sequence folder links outside the RAW tree (to "
+                                         f"{target}); skipped", "layout", path=sequence_id,
+                                         sequence_id=sequence_id))
+                quarantined.append(sequence_id)
+                continue
+            escaped: list[tuple[Path, Path]] = []
             try:
                 folder_combo = parse_facs(folder, source=sequence_id)
             except FacsParseError as error:
                 problems.append(_error_row(f"folder name is not an AU combination: {error.reason}",
                                            "layout", path=sequence_id, sequence_id=sequence_id))
                 folder_combo = None
-            files, clashes = _files_by_frame(folder_dir, pattern, exts)
+            files, clashes = _files_by_frame(folder_dir, pattern, exts, raw, escaped)
             for first, second, frame in clashes:
                 problems.append(_error_row(
                     f"frame {frame} appears twice ({first.name} and {second.name})", "layout",
@@ -394,13 +440,16 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
                                                sequence_id=sequence_id))
             groundtruth: dict[int, Path] = {}
             if with_groundtruth:
-                gt_files, _ = _files_by_frame(raw / "groundtruth" / subject / folder, pattern, {"npz"})
+                gt_files, _ = _files_by_frame(raw / "groundtruth" / subject / folder, pattern,
+                                              {"npz"}, raw, escaped)
                 groundtruth = gt_files["npz"]
                 for frame in frame_numbers:
                     if frame not in groundtruth:
                         problems.append(_error_row(
                             f"frame {frame} has no ground-truth .npz", "groundtruth",
                             path=f"groundtruth/{sequence_id}", sequence_id=sequence_id))
+            problems += _escape_rows(escaped, raw, sequence_id)
+            escaped.clear()
             key = (subject, folder)
             if key in bad_rows:
                 problems.append(bad_rows[key])
@@ -430,7 +479,11 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
                     f"{len(frame_numbers)} frames", "gap", path=sequence_id,
                     sequence_id=sequence_id, severity="warning"))
             annotation_files, _ = _files_by_frame(raw / "annotations" / subject / folder,
-                                                  pattern, {"pts"})
+                                                  pattern, {"pts"}, raw, escaped)
+            if escaped:  # an annotation link out of the tree spoils the sequence too
+                errors += _escape_rows(escaped, raw, sequence_id)
+                quarantined.append(sequence_id)
+                continue
             specs.append(SequenceSpec(
                 subject=subject, folder=folder, combo=combo.canonical, source=source,
                 peak_frame=peak,
@@ -446,6 +499,12 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
         errors.append(_error_row(f"coded sequence {key[0]}/{key[1]} has no folder", "coding",
                                  path="facs_coding.csv", severity="warning"))
     return specs, errors, subjects, quarantined
+
+
+def _escape_rows(escaped: list[tuple[Path, Path]], raw: Path, sequence_id: str) -> list[dict]:
+    return [_error_row(f"links outside the RAW tree (to {target}); not read", "layout",
+                       path=os.path.relpath(path, raw), sequence_id=sequence_id)
+            for path, target in escaped]
 
 
 def _ranges(numbers: Sequence[int]) -> str:
@@ -539,6 +598,12 @@ def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
         paths = [f.mesh for f in spec.frames] + [f.texture for f in spec.frames if f.texture] \
             + [f.groundtruth for f in spec.frames if f.groundtruth] + [p for _, p in spec.annotations]
         for rel in paths:
+            target = escapes(raw / rel, raw)
+            if target is not None:
+                result.errors.append(_error_row(
+                    f"path leads outside the RAW tree (to {target}); not read", "layout",
+                    path=str(rel), sequence_id=sequence_id))
+                return result
             checksums[rel], size = _sha256(raw / rel)
             sizes += size
     except OSError as error:

@@ -55,10 +55,10 @@ def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
 
 
 def grid_step_for(template_mask: np.ndarray, margin_px: int, n_vertices: int) -> int:
-    """The grid spacing (px) that gives about ``n_vertices`` inside the mask."""
+    """The finest grid spacing (px) that gives at most about ``n_vertices`` inside the mask."""
     inside = ndimage.binary_erosion(template_mask, iterations=margin_px).sum() if margin_px \
         else template_mask.sum()
-    return max(1, int(round(np.sqrt(inside / max(n_vertices, 1)))))
+    return max(1, int(np.ceil(np.sqrt(inside / max(n_vertices, 1)))))
 
 
 def nearest_fill_indices(mask: np.ndarray) -> np.ndarray:
