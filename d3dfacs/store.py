@@ -492,7 +492,8 @@ class Store:
     # -- the writer lock ------------------------------------------------------
 
     @contextlib.contextmanager
-    def lock(self, timeout: float = LOCK_TIMEOUT_S, poll: float = 0.05) -> Iterator[dict]:
+    def lock(self, timeout: float = LOCK_TIMEOUT_S, poll: float = 0.05, *,
+             name: str = ".lock", on_wait=None) -> Iterator[dict]:
         """Hold ``STORE/.lock`` (the single-writer lock) for a block.
 
         The lock file holds the holder's host, pid, command and time. A
@@ -508,20 +509,22 @@ class Store:
         holder = {"host": socket.gethostname(), "pid": os.getpid(),
                   "command": " ".join(sys.argv)[:500], "time": _now().isoformat(),
                   "token": uuid.uuid4().hex}
-        path = self._path(".lock")
+        path = self._path(name)
         deadline = time.monotonic() + timeout
+        told = False
         while True:
             if self._try_lock(path, holder):
                 break
             current = self._read_lock(path)
+            if on_wait is not None and not told and current is not None:
+                on_wait(_describe_holder(current))
+                told = True
             if current is not None and _is_stale(current):
                 with contextlib.suppress(FileNotFoundError):
                     self.fs.rm_file(path)
                 continue
             if time.monotonic() >= deadline:
-                who = ("unknown holder" if current is None else
-                       f"pid {current.get('pid')} on {current.get('host')} "
-                       f"({current.get('command')!r}) since {current.get('time')}")
+                who = "unknown holder" if current is None else _describe_holder(current)
                 raise StoreError(f"{self._url(path)}: store is locked by {who}; waited "
                                  f"{timeout:g} s. If that process is gone, delete the lock file.")
             time.sleep(poll)
@@ -533,6 +536,18 @@ class Store:
                 with contextlib.suppress(FileNotFoundError):
                     self.fs.rm_file(path)
 
+    def run_lock(self, timeout: float = 3600.0, on_wait=None):
+        """Hold ``STORE/.run.lock`` for a whole command that writes arrays
+        (``d3dfacs run``), so two such commands on one store take turns.
+
+        Two runs of one step plan the same fingerprinted output prefixes; if
+        they overlapped, one would erase a prefix the other had just
+        catalogued. ``on_wait(holder_description)`` is called once if the
+        lock is taken. Same protocol as :meth:`lock` (a separate file, so
+        the holder still commits with :meth:`lock`).
+        """
+        return self.lock(timeout=timeout, poll=0.5, name=".run.lock", on_wait=on_wait)
+
     def _try_lock(self, path: str, holder: dict) -> bool:
         data = json.dumps(holder).encode()
         if self.is_local:
@@ -540,8 +555,15 @@ class Store:
                 fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 return False
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+            except OSError:
+                # A full disk: an empty lock file nobody could prove stale
+                # would block every later writer.
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+                raise
             return True
         try:
             # An exclusive create: s3fs sends PUT with If-None-Match: *, which
@@ -657,6 +679,9 @@ class Store:
         """
         self._require_writable()
         prefix = check_relative_path(prefix, "array prefix", self.url)
+        # Against the newest catalogue, not the one this object opened:
+        # another process may have catalogued this prefix since.
+        self.refresh()
         visible = self.visible_prefixes()
         if any(prefix == p or prefix.startswith(p + "/") or p.startswith(prefix + "/")
                for p in visible):
@@ -705,8 +730,14 @@ class Store:
                                   attributes=dict(attrs or {}), fill_value=0, overwrite=False)
 
     def finish_prefix(self, group: zarr.Group) -> None:
-        """Mark a prefix complete (after its last array is written)."""
-        group.attrs["complete"] = True
+        """Mark a prefix complete (after its last array is written).
+
+        Also records the prefix's inventory (attribute ``objects``: every
+        key under it but the group's own ``zarr.json``), in the same write,
+        so that ``d3dfacs check`` can tell a deleted chunk from one zarr
+        never wrote (chunks equal to the fill value are not stored).
+        """
+        group.attrs.update({"complete": True, "objects": prefix_inventory(group)})
 
     def write_arrays(self, prefix: str,
                      arrays: Mapping[str, tuple[np.ndarray, Sequence[str], Mapping]],
@@ -884,6 +915,21 @@ class Store:
         return _query.sql(self, query)
 
 
+def prefix_inventory(group: zarr.Group) -> list[str]:
+    """Sorted keys under a group, relative to it, without its ``zarr.json``
+    (one listing; on object storage one ListObjectsV2 per 1000 keys)."""
+    from zarr.core.sync import sync
+
+    base = group.store_path.path.strip("/")
+    start = f"{base}/" if base else ""
+
+    async def collect():
+        return [key async for key in group.store_path.store.list_prefix(start)]
+
+    keys = sorted(k[len(start):] for k in sync(collect()))
+    return [k for k in keys if k and k != "zarr.json"]
+
+
 class _FreshPrefixStore(zarr.storage.FsspecStore):
     """A zarr store over a prefix that :meth:`Store.begin_prefix` just erased.
 
@@ -907,6 +953,11 @@ class _FreshPrefixStore(zarr.storage.FsspecStore):
         base = prefix.rstrip("/")
         if not base or any(k == base or k.startswith(base + "/") for k in self._written):
             await super().delete_dir(prefix)
+
+
+def _describe_holder(holder: Mapping) -> str:
+    return (f"pid {holder.get('pid')} on {holder.get('host')} "
+            f"({holder.get('command')!r}) since {holder.get('time')}")
 
 
 def _is_stale(holder: Mapping) -> bool:

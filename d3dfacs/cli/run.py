@@ -33,6 +33,8 @@ def configure(parser) -> None:
                        help="start a Dask LocalCluster with N worker processes")
     parser.add_argument("--commit-every", type=float, default=5.0, metavar="SECONDS",
                         help="commit finished sequences at least this often (default 5)")
+    parser.add_argument("--lock-timeout", type=float, default=3600.0, metavar="SECONDS",
+                        help="wait this long for another run on the same store (default 3600)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -54,11 +56,20 @@ def run(args) -> int:
     transform = get_transform(args.step)
     params = transform.resolve_params(parse_key_values(args.param, "--param"))
     store = open_store(args, mode="r+")
-    report = run_transform(
-        store, transform, where=args.where, params=params, force=args.force,
-        executor="serial" if args.serial else "process", workers=args.workers,
-        scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet,
-        commit_every_s=args.commit_every)
+
+    def waiting(holder: str) -> None:
+        print(f"d3dfacs run: another run holds {store.url}/.run.lock ({holder}); waiting "
+              f"up to {args.lock_timeout:g} s", file=sys.stderr)
+
+    # Two runs on one store take turns: the second then finds the first's
+    # outputs up to date instead of rewriting the same prefixes.
+    with store.run_lock(timeout=args.lock_timeout, on_wait=waiting):
+        store.refresh()
+        report = run_transform(
+            store, transform, where=args.where, params=params, force=args.force,
+            executor="serial" if args.serial else "process", workers=args.workers,
+            scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet,
+            commit_every_s=args.commit_every)
     print(report.summary_line())
     for sequence_id, error in {**report.failed, **report.blocked}.items():
         print(f"  {sequence_id}: {error}", file=sys.stderr)
