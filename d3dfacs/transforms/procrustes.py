@@ -79,7 +79,7 @@ def _whole(shape, params):
 
 
 TRANSFORM = Procrustes(
-    name="procrustes", version="1",
+    name="procrustes", version="2",
     description="Remove head pose from the registered meshes by generalised Procrustes analysis.",
     params=(
         Param("method", str, "aam_tps", choices=METHODS, help="whose registered meshes"),

@@ -130,7 +130,7 @@ def _whole(shape, params):
 
 
 TRANSFORM = SampleMeshes(
-    name="sample_meshes", version="1",
+    name="sample_meshes", version="2",
     description="Sample the globally registered UV space into meshes of one topology (mm).",
     params=(
         Param("method", str, "aam_tps", choices=METHODS, help="whose registration to sample"),
