@@ -11,6 +11,13 @@ PIPELINE = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global
             "sample_meshes", "procrustes", "build_model")
 
 
+#: The baseline's features: the AAM-tracked landmarks, as each frame's change
+#: from its sequence's neutral. (Model parameters, ``model:default@neutral``,
+#: work too but score lower on the small corpus: the registered meshes carry
+#: more noise than the tracked landmarks.)
+DEMO_FEATURES = "landmarks:aam_tps@neutral"
+
+
 @dataclass
 class DemoResult:
     raw_dir: Path
@@ -71,6 +78,6 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     result.splits_dir = out_dir / "splits_kfold3"
     result.reports["splits"] = _timed(
         result, "splits (kfold:3)", make_splits, store.refresh(), "kfold:3",
-        out=result.splits_dir, features="model:default@neutral", frames="apex:2")
+        out=result.splits_dir, features=DEMO_FEATURES, frames="apex:2", min_count=3)
     result.reports["baseline"] = _timed(result, "baseline", run_baseline, result.splits_dir)
     return result

@@ -44,8 +44,9 @@ def run(args) -> int:
     print(f"\nevaluation report: {evaluation.report_path}")
     print(evaluation.headline.rename(columns=HEADLINE_HEADERS).to_string(
         index=False, float_format=lambda v: f"{v:.3f}"))
-    print(f"\nAU recognition baseline (logistic regression on model parameters, "
-          f"kfold:3 splits in {result.splits_dir}):")
+    from ..demo import DEMO_FEATURES
+    print(f"\nAU recognition baseline (logistic regression per AU on {DEMO_FEATURES}, "
+          f"kfold:3 subject-exclusive splits in {result.splits_dir}):")
     print(format_table(result.reports["baseline"]))
     print("\ntime per stage:")
     for label, seconds in result.timings_s.items():
