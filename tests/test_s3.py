@@ -49,7 +49,8 @@ def corpus(tiny_corpus_factory):
 
 
 def _pipeline(raw, url, storage_options=None) -> Store:
-    report = ingest(raw, url, storage_options=storage_options, workers=1, progress=False)
+    report = ingest(raw, url, storage_options=storage_options, workers=1, progress=False,
+                    with_groundtruth=True)
     assert len(report.ingested) == 4 and not report.quarantined
     store = Store.open(url, storage_options=storage_options, mode="r+")
     for step, params in STEPS:
@@ -149,6 +150,18 @@ def test_materialise_from_s3(stores, tmp_path):
     assert a.keys() == b.keys() and a
     for path in a:
         np.testing.assert_array_equal(a[path][...], b[path][...], err_msg=path)
+
+
+def test_evaluate_on_s3_equals_local(stores, s3, tmp_path):
+    from d3dfacs.evaluation import evaluate
+    local, remote = stores
+    evaluate(local, methods="lk", out=tmp_path / "a", figure4_sequences=0, n_samples=5,
+             progress=False)
+    assert main(["evaluate", remote.url, "--methods", "lk", "--out", str(tmp_path / "b"),
+                 "--figure4", "0", "--samples", "5", "--quiet", *s3.cli_options]) == 0
+    for name in ("headline", "dense_per_frame", "tracking_per_frame"):
+        a = pq.read_table(tmp_path / "a" / f"{name}.parquet")
+        assert a.num_rows and a.equals(pq.read_table(tmp_path / "b" / f"{name}.parquet")), name
 
 
 def test_cli_commands_take_s3_urls(stores, s3, capsys, tmp_path):
