@@ -61,15 +61,12 @@ def run(args) -> int:
         print(f"d3dfacs run: another run holds {store.url}/.run.lock ({holder}); waiting "
               f"up to {args.lock_timeout:g} s", file=sys.stderr)
 
-    # Two runs on one store take turns: the second then finds the first's
-    # outputs up to date instead of rewriting the same prefixes.
-    with store.run_lock(timeout=args.lock_timeout, on_wait=waiting):
-        store.refresh()
-        report = run_transform(
-            store, transform, where=args.where, params=params, force=args.force,
-            executor="serial" if args.serial else "process", workers=args.workers,
-            scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet,
-            commit_every_s=args.commit_every)
+    report = run_transform(
+        store, transform, where=args.where, params=params, force=args.force,
+        executor="serial" if args.serial else "process", workers=args.workers,
+        scheduler=args.scheduler, dask_local=args.dask_local, progress=not args.quiet,
+        commit_every_s=args.commit_every, lock_timeout=args.lock_timeout,
+        on_lock_wait=waiting)
     print(report.summary_line())
     for sequence_id, error in {**report.failed, **report.blocked}.items():
         print(f"  {sequence_id}: {error}", file=sys.stderr)

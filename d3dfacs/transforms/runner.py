@@ -373,8 +373,13 @@ def _dask_iter(tasks, scheduler, dask_local):
 def run(store, transform: Transform | str, *, where=None, params: Mapping | None = None,
         force: bool = False, executor: str = "process", workers: int = 2,
         scheduler: str | None = None, dask_local: int | None = None,
-        progress: bool = True, commit_every_s: float = 5.0) -> RunReport:
+        progress: bool = True, commit_every_s: float = 5.0, lock_timeout: float = 3600.0,
+        on_lock_wait=None) -> RunReport:
     """Run a transform over the catalogue rows that ``where`` selects.
+
+    Two runs on one store take turns on ``STORE/.run.lock``: the second then
+    finds the first's outputs up to date instead of rewriting the same
+    fingerprinted prefixes.
 
     Parameters
     ----------
@@ -399,6 +404,10 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
         Show sequences done, frames per second and the time left.
     commit_every_s : float
         Commit finished results to the catalogue at least this often.
+    lock_timeout : float
+        Seconds to wait for another run holding the store's run lock.
+    on_lock_wait : callable, optional
+        Called with the holder's description if the lock is taken.
 
     Returns
     -------
@@ -407,10 +416,21 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
     from . import get_transform
 
     transform = get_transform(transform) if isinstance(transform, str) else transform
-    resolved = transform.bind_params(store, transform.resolve_params(params))
+    resolved = transform.resolve_params(params)
     if executor not in ("process", "serial"):
         raise ParameterError(f"unknown executor {executor!r}: serial or process "
                              "(or give scheduler= / dask_local= for Dask)")
+    with store.run_lock(timeout=lock_timeout, on_wait=on_lock_wait):
+        store.refresh()
+        resolved = transform.bind_params(store, resolved)
+        return _run_locked(store, transform, resolved, where=where, force=force,
+                           executor=executor, workers=workers, scheduler=scheduler,
+                           dask_local=dask_local, progress=progress,
+                           commit_every_s=commit_every_s)
+
+
+def _run_locked(store, transform, resolved, *, where, force, executor, workers, scheduler,
+                dask_local, progress, commit_every_s) -> RunReport:
     if isinstance(transform, AggregateTransform):
         return run_aggregate(store, transform, resolved, where=where, force=force,
                              progress=progress)
