@@ -166,3 +166,14 @@ def test_model_commands_write_tables_figures_and_meshes(pipeline_store, tmp_path
     n_frames = int(pipeline_store.table("sequences").set_index("sequence_id").loc[sequence_id, "n_frames"])
     assert len(list((tmp_path / "re").glob("*.obj"))) == n_frames
     assert "storage_ratio" in capsys.readouterr().out
+
+
+def test_lineage_of_a_model_trajectory_stays_with_its_sequence(pipeline_store):
+    from d3dfacs.transforms.provenance import lineage
+    derived = pipeline_store.table("derived")
+    row = derived[(derived["step"] == "model_default") & (derived["sequence_id"] != "*")].iloc[-1]
+    chain = lineage(pipeline_store, row["array_path"] + "/b_shape")
+    steps = [entry["step"] for entry in chain]
+    assert steps[:4] == ["model_default", "procrustes_aam_tps", "meshes_aam_tps", "global_aam_tps"]
+    assert steps.count("raw") == 1 and steps[-1] == "raw"
+    assert {entry["sequence_id"] for entry in chain} == {row["sequence_id"]}

@@ -94,7 +94,7 @@ def lineage(store, array_path: str) -> list[dict]:
     if match.empty:
         raise D3dfacsError(f"no derived output contains {array_path!r}; "
                            "see 'd3dfacs status' for the current outputs")
-    chain = []
+    chain, raw = [], None
     record = match.iloc[0]
     while True:
         chain.append({
@@ -104,17 +104,24 @@ def lineage(store, array_path: str) -> list[dict]:
             "code_version": record["code_version"], "created_at": str(record["created_at"]),
         })
         inputs = dict(item.split(":", 1) for item in record["input_fingerprints"])
-        upstream = [(s, fp) for s, fp in inputs.items() if s != RAW_STEP]
-        if RAW_STEP in inputs:
-            chain.append(_raw_entry(store, record["sequence_id"], inputs[RAW_STEP]))
+        raw = raw or inputs.get(RAW_STEP)
+        # follow this sequence's own inputs (a template is another sequence's)
+        upstream = [(s, fp) for s, fp in sorted(inputs.items()) if s not in (RAW_STEP, "template")]
         if not upstream:
-            return chain
+            break
         step, fp = upstream[0]
         found = derived[(derived["fingerprint"] == fp) & (derived["step"] == step)]
         if found.empty:
-            chain.append({"step": step, "fingerprint": fp, "missing": True})
+            chain.append({"step": step, "sequence_id": record["sequence_id"],
+                          "fingerprint": fp, "missing": True})
             return chain
-        record = found.iloc[0]
+        # a selection-wide step gives every sequence the same fingerprint:
+        # follow this sequence's own row
+        same = found[found["sequence_id"] == record["sequence_id"]]
+        record = (same if len(same) else found).iloc[0]
+    if raw:
+        chain.append(_raw_entry(store, record["sequence_id"], raw))
+    return chain
 
 
 def _raw_entry(store, sequence_id: str, content_hash: str) -> dict:
