@@ -23,7 +23,7 @@ import numpy as np
 from ..image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
 from ..registration.warp import count_folds, resample
-from .base import RAW_STEP, OutputSpec, Param
+from .base import RAW_STEP, OutputSpec, Param, one_frame_chunks, whole_array_chunks
 
 RASTERISE_STEP = "rasterise"
 
@@ -43,27 +43,21 @@ def _mask_kwargs(shape, params):
     return mask_array_kwargs(shape[1:3])
 
 
-def _frame_chunks(shape, params):
-    return {"chunks": (1,) + tuple(shape[1:])}
-
-
-def _whole(shape, params):
-    return {"chunks": tuple(shape)}
 
 
 def registration_outputs() -> tuple[OutputSpec, ...]:
     return (
-        OutputSpec("warp", "float32", ("frame", "v", "u", "xy"), "px", _frame_chunks),
-        OutputSpec("landmarks", "float32", ("frame", "landmark", "xy"), "px", _whole),
-        OutputSpec("texture", "uint8", ("frame", "v", "u", "rgb"), "", _frame_chunks),
+        OutputSpec("warp", "float32", ("frame", "v", "u", "xy"), "px", one_frame_chunks),
+        OutputSpec("landmarks", "float32", ("frame", "landmark", "xy"), "px", whole_array_chunks),
+        OutputSpec("texture", "uint8", ("frame", "v", "u", "rgb"), "", one_frame_chunks),
         OutputSpec("image3d", "float32", ("frame", "v", "u", "xyz"), "mm", _image3d_kwargs),
         OutputSpec("mask", "bool", ("frame", "v", "u"), "", _mask_kwargs),
-        OutputSpec("residual", "float32", ("frame",), "grey level in [0, 1]", _whole),
-        OutputSpec("folds", "int32", ("frame",), "pixels", _whole),
-        OutputSpec("converged", "bool", ("frame",), "", _whole),
-        OutputSpec("reinitialised", "bool", ("frame",), "", _whole),
-        OutputSpec("landmark_error_px", "float32", ("frame",), "px", _whole),
-        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+        OutputSpec("residual", "float32", ("frame",), "grey level in [0, 1]", whole_array_chunks),
+        OutputSpec("folds", "int32", ("frame",), "pixels", whole_array_chunks),
+        OutputSpec("converged", "bool", ("frame",), "", whole_array_chunks),
+        OutputSpec("reinitialised", "bool", ("frame",), "", whole_array_chunks),
+        OutputSpec("landmark_error_px", "float32", ("frame",), "px", whole_array_chunks),
+        OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     )
 
 

@@ -77,6 +77,21 @@ def _coerce(kind: type, value: Any) -> Any:
     return kind(value)
 
 
+def whole_array_chunks(shape, params) -> dict:
+    """``array_kwargs`` for a small array stored as one chunk."""
+    return {"chunks": tuple(shape)}
+
+
+def one_frame_chunks(shape, params) -> dict:
+    """``array_kwargs`` for per-frame images: one chunk per frame."""
+    return {"chunks": (1,) + tuple(shape[1:])}
+
+
+def frame_block_chunks(shape, params) -> dict:
+    """``array_kwargs`` for per-frame meshes: blocks of up to 64 frames."""
+    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
+
+
 @dataclass(frozen=True)
 class OutputSpec:
     """A derived array a transform writes for each sequence.

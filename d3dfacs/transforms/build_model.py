@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..model import build_model, learn_au_displacements, load_model
-from .base import AGGREGATE_ID, AggregateTransform, OutputSpec, Param
+from .base import AGGREGATE_ID, AggregateTransform, OutputSpec, Param, whole_array_chunks
 from .procrustes import procrustes_step
 from .register_global import METHODS
 
@@ -108,9 +108,6 @@ def open_model(store, name: str):
     return load_model(store.zarr_root[row.iloc[0]["array_path"]], name)
 
 
-def _whole(shape, params):
-    return {"chunks": tuple(shape)}
-
 
 TRANSFORM = BuildModel(
     name="build_model", version="1",
@@ -124,7 +121,7 @@ TRANSFORM = BuildModel(
         Param("texture", bool, True, help="also build the texture model"),
     ),
     writes=(
-        OutputSpec("b_shape", "float32", ("frame", "component"), "", _whole),
-        OutputSpec("b_texture", "float32", ("frame", "texture_component"), "", _whole),
+        OutputSpec("b_shape", "float32", ("frame", "component"), "", whole_array_chunks),
+        OutputSpec("b_texture", "float32", ("frame", "texture_component"), "", whole_array_chunks),
     ),
     extra={"order": 9, "step_prefix": MODEL_PREFIX})

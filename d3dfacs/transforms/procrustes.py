@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..procrustes import remove_pose, robust_procrustes
-from .base import AggregateTransform, OutputSpec, Param
+from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks,
+                   whole_array_chunks)
 from .register_global import METHODS
 from .sample_meshes import meshes_step
 
@@ -70,12 +71,6 @@ class Procrustes(AggregateTransform):
         return summaries, overall
 
 
-def _frames(shape, params):
-    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
-
-
-def _whole(shape, params):
-    return {"chunks": tuple(shape)}
 
 
 TRANSFORM = Procrustes(
@@ -89,13 +84,13 @@ TRANSFORM = Procrustes(
               help="fit the pose on this share of the most rigid vertices (1: plain GPA)"),
     ),
     writes=(
-        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", _frames),
-        OutputSpec("pose", "float64", ("frame", "row", "col"), "mm (translation)", _whole),
-        OutputSpec("rms_before_mm", "float64", ("frame",), "mm", _whole),
-        OutputSpec("rms_after_mm", "float64", ("frame",), "mm", _whole),
-        OutputSpec("faces", "int32", ("face", "corner"), "", _whole),
-        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", _whole),
-        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", _frames),
-        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", frame_block_chunks),
+        OutputSpec("pose", "float64", ("frame", "row", "col"), "mm (translation)", whole_array_chunks),
+        OutputSpec("rms_before_mm", "float64", ("frame",), "mm", whole_array_chunks),
+        OutputSpec("rms_after_mm", "float64", ("frame",), "mm", whole_array_chunks),
+        OutputSpec("faces", "int32", ("face", "corner"), "", whole_array_chunks),
+        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", whole_array_chunks),
+        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", frame_block_chunks),
+        OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     ),
     extra={"order": 8, "step_prefix": "procrustes_"})

@@ -13,9 +13,8 @@ import numpy as np
 from ..errors import ParameterError
 from ..registration.track import chain_to_template, register_to_template
 from ..registration.warp import count_folds
-from ._register import RASTERISE_STEP, _frame_chunks, _image3d_kwargs, _mask_kwargs, _whole, \
-    load_sequence, write_resampled
-from .base import RAW_STEP, OutputSpec, Param, Transform
+from ._register import RASTERISE_STEP, _image3d_kwargs, _mask_kwargs, load_sequence, write_resampled
+from .base import RAW_STEP, OutputSpec, Param, Transform, one_frame_chunks, whole_array_chunks
 
 METHODS = ("aam_tps", "aam_flow", "lk_tps", "lk")
 
@@ -88,12 +87,12 @@ TRANSFORM = RegisterGlobal(
     ),
     reads=(RAW_STEP, RASTERISE_STEP),
     writes=(
-        OutputSpec("warp", "float32", ("frame", "v", "u", "xy"), "px", _frame_chunks),
-        OutputSpec("texture", "uint8", ("frame", "v", "u", "rgb"), "", _frame_chunks),
+        OutputSpec("warp", "float32", ("frame", "v", "u", "xy"), "px", one_frame_chunks),
+        OutputSpec("texture", "uint8", ("frame", "v", "u", "rgb"), "", one_frame_chunks),
         OutputSpec("image3d", "float32", ("frame", "v", "u", "xyz"), "mm", _image3d_kwargs),
         OutputSpec("mask", "bool", ("frame", "v", "u"), "", _mask_kwargs),
-        OutputSpec("template_warp", "float32", ("v", "u", "xy"), "px", _whole),
-        OutputSpec("folds", "int32", ("frame",), "pixels", _whole),
-        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+        OutputSpec("template_warp", "float32", ("v", "u", "xy"), "px", whole_array_chunks),
+        OutputSpec("folds", "int32", ("frame",), "pixels", whole_array_chunks),
+        OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     ),
     extra={"order": 6, "step_prefix": "global_"})

@@ -29,7 +29,8 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import D3dfacsError, ParameterError
-from .base import AGGREGATE_ID, RAW_STEP, AggregateTransform, Transform, fingerprint
+from .base import (AGGREGATE_ID, RAW_STEP, AggregateTransform, Transform, fingerprint,
+                   one_frame_chunks, whole_array_chunks)
 
 
 @dataclass(frozen=True)
@@ -150,7 +151,7 @@ class OutputSink:
         """An empty output array ``name`` of ``shape``, with the declared dtype,
         dimension names and chunking, to be filled by the caller."""
         out = self._transform.output(name)
-        kwargs = dict(chunks=(1,) + tuple(shape[1:]) if len(shape) > 1 else tuple(shape))
+        kwargs = (one_frame_chunks if len(shape) > 1 else whole_array_chunks)(shape, self._spec.params)
         if out.array_kwargs is not None:
             kwargs.update(out.array_kwargs(tuple(shape), self._spec.params))
         kwargs.update(overrides)

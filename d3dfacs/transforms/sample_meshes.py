@@ -16,7 +16,7 @@ from scipy import ndimage
 
 from ..errors import ParameterError
 from ..raster import px_to_uv
-from .base import OutputSpec, Param, Transform
+from .base import OutputSpec, Param, Transform, frame_block_chunks, whole_array_chunks
 from .register_global import METHODS, default_template, global_step
 
 
@@ -121,12 +121,6 @@ class SampleMeshes(Transform):
                 "filled_fraction": float(filled.mean())}
 
 
-def _frames(shape, params):
-    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
-
-
-def _whole(shape, params):
-    return {"chunks": tuple(shape)}
 
 
 TRANSFORM = SampleMeshes(
@@ -145,12 +139,12 @@ TRANSFORM = SampleMeshes(
         Param("template", str, "", help="template sequence id (as register_global's)"),
     ),
     writes=(
-        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", _frames),
-        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", _frames),
-        OutputSpec("filled", "bool", ("frame", "vertex"), "", _whole),
-        OutputSpec("faces", "int32", ("face", "corner"), "", _whole),
-        OutputSpec("grid_px", "int32", ("vertex", "xy"), "px", _whole),
-        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", _whole),
-        OutputSpec("neutral_index", "int32", ("one",), "", _whole),
+        OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", frame_block_chunks),
+        OutputSpec("colours", "uint8", ("frame", "vertex", "rgb"), "", frame_block_chunks),
+        OutputSpec("filled", "bool", ("frame", "vertex"), "", whole_array_chunks),
+        OutputSpec("faces", "int32", ("face", "corner"), "", whole_array_chunks),
+        OutputSpec("grid_px", "int32", ("vertex", "xy"), "px", whole_array_chunks),
+        OutputSpec("uv_grid", "float32", ("vertex", "st"), "", whole_array_chunks),
+        OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     ),
     extra={"order": 7, "step_prefix": "meshes_"})
