@@ -4,7 +4,8 @@ import pytest
 
 from d3dfacs.errors import ParameterError
 from d3dfacs.registration.warp import (compose, count_folds, fold_mask, identity_warp,
-                                       invert_warp, jacobian_determinant, resample)
+                                       invert_warp, jacobian_determinant, resample,
+                                       resample_masked)
 
 
 def smooth_warp(shape, amplitude=3.0):
@@ -66,6 +67,34 @@ def test_resample_dtypes_and_translation():
     assert out_mask[4:9, 4:10].all()
     many = rng.normal(size=shape + (7,)).astype(np.float32)
     assert np.abs(resample(many, shift)[:-1, :-2] - many[1:, 2:]).max() < 1e-6
+
+
+def test_masked_resample_never_mixes_uncovered_zeros_into_3d_samples():
+    # A slanted plane 400-500 mm from the origin with a square hole and an edge.
+    rows, cols = 40, 50
+    y, x = np.mgrid[0:rows, 0:cols].astype(np.float32)
+    xyz = np.stack([x, y, 400 + 2 * x], -1).astype(np.float32)
+    mask = np.ones((rows, cols), bool)
+    mask[15:22, 20:28] = False
+    mask[:, 40:] = False
+    xyz[~mask] = 0
+    warp = identity_warp((rows, cols)) + np.float32([0.4, 0.3])
+    plain = resample(xyz, warp)
+    plain_covered = resample(mask, warp)
+    values, covered = resample_masked(xyz, mask, warp)
+    assert np.array_equal(covered, plain_covered)   # same coverage as resampling the mask
+    truth_z = 400 + 2 * warp[..., 0]
+    # Plain bilinear drags samples beside the hole toward the origin by
+    # tens of mm; the masked samples stay on the plane (within its slope
+    # times the sub-pixel offset, 2 x 0.4 px = 0.8 mm).
+    assert np.abs(plain[..., 2] - truth_z)[covered].max() > 100
+    assert np.abs(values[..., 2] - truth_z)[covered].max() < 0.81
+    assert np.all(values[~covered] == 0)
+    rgb = np.full((rows, cols, 3), 200, np.uint8)
+    rgb_values, _ = resample_masked(rgb, mask, warp)
+    assert rgb_values.dtype == np.uint8 and np.all(rgb_values[covered] == 200)
+    with pytest.raises(ParameterError, match="min_weight"):
+        resample_masked(xyz, mask, warp, min_weight=0)
 
 
 def test_fold_counting_zero_on_smooth_and_finds_planted_fold():

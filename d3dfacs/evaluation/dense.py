@@ -27,7 +27,7 @@ import pandas as pd
 
 from ..errors import ParameterError
 from ..image3d import mesh_to_image3d
-from ..registration.warp import check_warp, resample
+from ..registration.warp import check_warp, resample_masked
 from .sources import frame_canonical_mesh, frame_numbers, peak_position
 
 #: Errors above this (mm) count as a gross failure in the headline table.
@@ -97,21 +97,9 @@ def sample_canonical(frame_mm: np.ndarray, frame_mask: np.ndarray,
     if np.shape(frame_mm)[:2] != np.shape(frame_mask) or np.shape(frame_mm)[2:] != (3,):
         raise ParameterError(f"frame canonical image {np.shape(frame_mm)} and mask "
                              f"{np.shape(frame_mask)} do not match")
-    frame_mask = np.asarray(frame_mask, bool)
-    # Channel by channel: numpy is slow at broadcasting over a last axis of 3.
-    values = np.empty(np.shape(frame_mm), np.float32)
-    for k in range(3):
-        values[..., k] = np.where(frame_mask, frame_mm[..., k], 0)
-    # Renormalise by the covered weight so uncovered neighbours (stored as 0)
-    # never pull a sample toward the origin; then demand full weight.
-    weight = resample(frame_mask.astype(np.float32), warp)
-    sampled = resample(values, warp)
-    full = weight >= FULL_WEIGHT
-    inverse = np.zeros_like(weight)
-    np.divide(1.0, weight, out=inverse, where=full)
-    inverse[~full] = np.nan
-    for k in range(3):
-        sampled[..., k] *= inverse
+    sampled, full = resample_masked(np.asarray(frame_mm, np.float32), frame_mask, warp,
+                                    min_weight=FULL_WEIGHT)
+    sampled[~full] = np.nan
     return sampled, full
 
 

@@ -27,11 +27,11 @@ from .tps import TpsModel, dense_tps_warp, evaluate_tps, fit_tps
 from .track import (TrackResult, chain_to_template, register_to_template, select_neutral,
                     track_aam_flow, track_aam_tps, track_lk, track_lk_tps)
 from .warp import (compose, count_folds, fold_mask, identity_warp, invert_warp,
-                   jacobian_determinant, resample)
+                   jacobian_determinant, resample, resample_masked)
 
 __all__ = ["AAM", "FitResult", "TpsModel", "TrackResult", "build_aam", "chain_to_template",
            "compose", "concatenated_flow", "count_folds", "dense_lk", "dense_tps_warp",
            "evaluate_tps", "fit_aam", "fit_tps", "fold_mask", "identity_warp",
            "invert_warp", "is_diverged", "jacobian_determinant", "pairwise_flows",
-           "register_to_template", "resample", "select_neutral", "track_aam_flow",
+           "register_to_template", "resample", "resample_masked", "select_neutral", "track_aam_flow",
            "track_aam_tps", "track_lk", "track_lk_tps", "track_points"]

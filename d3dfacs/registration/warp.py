@@ -105,6 +105,54 @@ def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linea
     return out.astype(dtype, copy=False)
 
 
+def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
+                    min_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Resample only the covered pixels of ``image``; uncovered ones carry no weight.
+
+    Plain bilinear resampling of a 3D image mixes the 0 stored at uncovered
+    pixels into samples at a hole's or the scan's edge, pulling them toward
+    the origin by up to half their distance from it (tens of mm). Here each
+    sample is the bilinear average of its *covered* neighbours only
+    (normalised convolution).
+
+    Parameters
+    ----------
+    image : (rows_a, cols_a[, channels]) array
+        Frame ``a``'s values (float32 xyz in mm, uint8 RGB, ...).
+    mask : (rows_a, cols_a) bool
+        Where ``image`` holds a value.
+    warp : (rows_b, cols_b, 2) float
+        Positions in ``a`` (``(x, y)`` px) of every output pixel.
+    min_weight : float
+        Covered bilinear weight (0-1] an output pixel needs to count as
+        covered: 0.5 keeps the coverage of :func:`resample` on a mask,
+        ``0.999`` demands all four neighbours.
+
+    Returns
+    -------
+    values : (rows_b, cols_b[, channels]) array of ``image``'s dtype
+        0 where not covered.
+    covered : (rows_b, cols_b) bool
+    """
+    mask = np.asarray(mask, bool)
+    image = np.asarray(image)
+    if image.shape[:2] != mask.shape:
+        raise ParameterError(f"image {image.shape} and mask {mask.shape} do not match")
+    if not 0.0 < min_weight <= 1.0:
+        raise ParameterError(f"min_weight must be in (0, 1], got {min_weight}")
+    weight = resample(mask.astype(np.float32), warp)
+    covered = weight >= min_weight
+    zeroed = np.where(mask if image.ndim == 2 else mask[..., None], image, 0).astype(np.float32)
+    summed = resample(zeroed, warp)
+    inverse = np.zeros_like(weight)
+    np.divide(1.0, weight, out=inverse, where=covered)
+    values = summed * (inverse if summed.ndim == 2 else inverse[..., None])
+    if np.issubdtype(image.dtype, np.integer):
+        info = np.iinfo(image.dtype)
+        values = np.clip(np.rint(values), info.min, info.max)
+    return values.astype(image.dtype, copy=False), covered
+
+
 def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:
     """Chain two warps into the warp from ``a`` to ``c``.
 

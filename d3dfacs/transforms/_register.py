@@ -7,7 +7,7 @@ arrays, so they can be compared on equal terms:
   the position in frame t showing the same skin point;
 - ``landmarks (frame, landmark, xy) float32`` px, tracked in each frame;
 - ``texture``, ``image3d`` and ``mask``: each frame resampled into the
-  neutral frame's UV space;
+  neutral frame's UV space from its covered pixels only (0 elsewhere);
 - per-frame quality: ``residual`` (RMS grey difference to the neutral),
   ``folds`` (folded warp pixels), ``converged``, ``reinitialised``, and,
   when ground truth was ingested, ``landmark_error_px`` (mean Euclidean
@@ -22,7 +22,7 @@ import numpy as np
 
 from ..image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
-from ..registration.warp import count_folds, resample
+from ..registration.warp import count_folds, resample_masked
 from .base import RAW_STEP, OutputSpec, Param, one_frame_chunks, whole_array_chunks
 
 RASTERISE_STEP = "rasterise"
@@ -108,10 +108,12 @@ def write_resampled(outputs, warps, textures, image3d, masks) -> None:
     for i in range(n):
         warp = warps[i]
         warp_out[i] = warp
-        texture_out[i] = resample(textures[i], warp)
-        registered_mask = resample(masks[i], warp)
+        # Only covered pixels contribute: the 0 stored at holes and past the
+        # scan's edge must not be averaged into the samples beside them.
+        xyz, registered_mask = resample_masked(image3d[i], masks[i], warp)
+        texture_out[i], _ = resample_masked(textures[i], masks[i], warp)
         mask_out[i] = registered_mask
-        image3d_out[i] = np.where(registered_mask[..., None], resample(image3d[i], warp), 0)
+        image3d_out[i] = xyz
 
 
 def write_registration(inputs, outputs, result, textures, image3d, masks) -> dict:

@@ -35,7 +35,7 @@ class AamTps(Transform):
 
 
 TRANSFORM = AamTps(
-    name="aam_tps", version="1",
+    name="aam_tps", version="2",
     description="Track 47 landmarks with a per-sequence AAM, warp densely by TPS.",
     params=NEUTRAL_PARAMS + AAM_PARAMS, reads=(RAW_STEP, RASTERISE_STEP),
     writes=registration_outputs(), extra={"order": 4})

@@ -33,7 +33,7 @@ class LucasKanade(Transform):
 
 
 TRANSFORM = LucasKanade(
-    name="lk", version="2",
+    name="lk", version="3",
     description="Register each frame to the neutral by concatenated pyramidal LK flow.",
     params=NEUTRAL_PARAMS + LK_PARAMS, reads=(RAW_STEP, RASTERISE_STEP),
     writes=registration_outputs(), extra={"order": 2})

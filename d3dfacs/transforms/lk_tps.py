@@ -22,7 +22,7 @@ class LucasKanadeTps(Transform):
 
 
 TRANSFORM = LucasKanadeTps(
-    name="lk_tps", version="2",
+    name="lk_tps", version="3",
     description="Track sparse points by LK and interpolate the warp between them by TPS.",
     params=NEUTRAL_PARAMS + (
         Param("n_points", int, 150, minimum=3, maximum=5000, help="sparse points tracked"),

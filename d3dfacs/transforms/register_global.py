@@ -78,7 +78,7 @@ class RegisterGlobal(Transform):
 
 
 TRANSFORM = RegisterGlobal(
-    name="register_global", version="1",
+    name="register_global", version="2",
     description="Warp every frame of every sequence into the template's UV frame.",
     params=(
         Param("method", str, "aam_tps", choices=METHODS, help="the Step 2 registration to chain"),
