@@ -11,11 +11,11 @@ PIPELINE = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global
             "sample_meshes", "procrustes", "build_model")
 
 
-#: The baseline's features: the AAM-tracked landmarks, as each frame's change
-#: from its sequence's neutral. (Model parameters, ``model:default@neutral``,
-#: work too but score lower on the small corpus: the registered meshes carry
-#: more noise than the tracked landmarks.)
-DEMO_FEATURES = "landmarks:aam_tps@neutral"
+#: The baseline's features: the dynamic model's shape and texture parameters,
+#: as each frame's change from its sequence's neutral (the issue's baseline).
+DEMO_FEATURES = "model:default@neutral"
+#: Scored too, for comparison: the AAM-tracked landmarks, the same way.
+COMPARISON_FEATURES = "landmarks:aam_tps@neutral"
 
 
 @dataclass
@@ -76,8 +76,12 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         result, "evaluate", evaluate, store.refresh(), out=out_dir / "report",
         model="default", frame_step=2, progress=progress)
     result.splits_dir = out_dir / "splits_kfold3"
-    result.reports["splits"] = _timed(
-        result, "splits (kfold:3)", make_splits, store.refresh(), "kfold:3",
-        out=result.splits_dir, features=DEMO_FEATURES, frames="apex:2", min_count=3)
-    result.reports["baseline"] = _timed(result, "baseline", run_baseline, result.splits_dir)
+    comparison_dir = out_dir / "splits_kfold3_landmarks"
+    for features, directory, key, label in (
+            (DEMO_FEATURES, result.splits_dir, "baseline", "model"),
+            (COMPARISON_FEATURES, comparison_dir, "comparison", "landmarks")):
+        result.reports[f"splits {key}"] = _timed(
+            result, f"splits kfold:3 ({label})", make_splits, store.refresh(), "kfold:3",
+            out=directory, features=features, frames="apex:2", min_count=3)
+        result.reports[key] = _timed(result, f"baseline ({label})", run_baseline, directory)
     return result

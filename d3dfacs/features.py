@@ -7,8 +7,8 @@ sequence (the frame axis is the ``frame_index`` of the ``frames`` table):
 source                  array (per sequence)                        row shape
 ======================  ==========================================  =========
 ``landmarks:<step>``    ``<derived array_path>/landmarks``          (47, 2) px
-``model:<name>``        ``<derived model_<name>>/b_shape`` and      (k1 + k2,)
-                        ``.../b_texture``, concatenated
+``model:<name>``        ``<derived model_<name>>/b_shape``          (k,)
+                        (the shape parameters b_X)
 ``groundtruth-          ``<array_prefix>/groundtruth/landmarks_mm`` (47, 3) mm
 landmarks``             (stored by ``ingest --with-groundtruth``)
 ``meshes:<method>``     ``<derived meshes_<method>>/vertices_mm``   (vertex, 3) mm
@@ -145,7 +145,7 @@ def array_paths(store, source: FeatureSource, sequence_ids) -> dict[str, list[st
     Returns
     -------
     dict of str -> list of str
-        One path per sequence, two for ``model`` (``b_shape``, ``b_texture``).
+        One path per sequence.
     """
     sequence_ids = sorted(set(sequence_ids))
     if source.step is not None:
@@ -153,7 +153,7 @@ def array_paths(store, source: FeatureSource, sequence_ids) -> dict[str, list[st
     else:
         sequences = store.table("sequences")
         prefixes = dict(zip(sequences["sequence_id"], sequences["array_prefix"]))
-    names = {"landmarks": ["landmarks"], "model": ["b_shape", "b_texture"],
+    names = {"landmarks": ["landmarks"], "model": ["b_shape"],
              "meshes": ["vertices_mm"], "textures": ["texture"],
              "groundtruth-landmarks": ["groundtruth/landmarks_mm"]}[source.kind]
     return {s: [f"{prefixes[s].rstrip('/')}/{n}" for n in names] for s in sequence_ids}

@@ -132,3 +132,51 @@ def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
             np.testing.assert_array_equal(X[i], expected)
     batches = [x for x, _ in iter_batches(tmp_path, fold=1, split="train", batch_size=5)]
     np.testing.assert_array_equal(np.concatenate(batches), X_train)
+
+
+#: The model-feature corpus: every subject performs every sequence, at the
+#: pipeline tests' resolution, so that the registered meshes are real
+#: registrations (AAM-TPS) rather than ground truth.
+MODEL_CORPUS = dict(preset="small", seed=0, sequences=COMBOS, n_frames=10,
+                    resolution=(256, 320), n_vertices=4000)
+MODEL_STEPS = ("rasterise", "aam_tps", "register_global", "sample_meshes", "procrustes",
+               "build_model")
+
+
+@pytest.fixture(scope="module")
+def model_store(tmp_path_factory):
+    """3 subjects x 4 sequences x 10 frames through the pipeline up to the model."""
+    from d3dfacs.ingest import ingest
+    from d3dfacs.store import Store
+    from d3dfacs.synth import generate_corpus
+    from d3dfacs.transforms import run
+    root = tmp_path_factory.mktemp("baseline_model")
+    generate_corpus(root / "raw", progress=False, workers=2, **MODEL_CORPUS)
+    ingest(root / "raw", root / "store", with_groundtruth=True, workers=2, progress=False)
+    store = Store.open(root / "store", mode="r+")
+    for step in MODEL_STEPS:
+        report = run(store, step, workers=2, progress=False)
+        assert not report.failed, (step, report.failed)
+    return Store.open(root / "store")
+
+
+@pytest.mark.parametrize("protocol", ["loso", "kfold:3"])
+def test_baseline_on_model_parameters_beats_chance(model_store, tmp_path, protocol):
+    # The issue's baseline: the dynamic model's b_X parameters, as each
+    # frame's change from its sequence's neutral, tracked by AAM-TPS and
+    # registered for real, on a corpus whose AUs are 1, 2, 4, 12, 25, 26.
+    make_splits(model_store, protocol, out=tmp_path, min_count=3, frames="apex:2",
+                features="model:default@neutral")
+    X_train, _, X_test, _ = load(tmp_path, fold=0)
+    from d3dfacs.transforms.build_model import open_model
+    k = open_model(model_store, "default").shape.n_components   # b_X only
+    assert X_train.shape[1] == X_test.shape[1] == k and k > 2
+    summary = run_baseline(tmp_path).set_index("au")
+    mean = summary.loc["mean"]
+    np.testing.assert_allclose(summary["f1_chance"].drop("mean"), 0.4)
+    # Measured (both protocols: 3 subjects): mean F1 0.794, AUC 0.947 against
+    # chance 0.400; every AU's F1 0.61-0.96. Before 3D images were resampled
+    # from covered pixels only, the same run gave F1 0.164, AUC 0.539: edge
+    # samples pulled toward the origin dominated the model's variance.
+    assert mean["f1"] > 0.65 and mean["auc"] > 0.9
+    assert (summary["f1"].drop("mean") > summary["f1_chance"].drop("mean")).all()

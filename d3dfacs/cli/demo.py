@@ -48,8 +48,12 @@ def run(args) -> int:
     print(f"\nAU recognition baseline (logistic regression per AU on {DEMO_FEATURES}, "
           f"kfold:3 subject-exclusive splits in {result.splits_dir}):")
     print(format_table(result.reports["baseline"]))
+    from ..demo import COMPARISON_FEATURES
+    comparison = result.reports["comparison"].set_index("au").loc["mean"]
+    print(f"the same splits on {COMPARISON_FEATURES}: mean F1 {comparison['f1']:.3f}, "
+          f"AUC {comparison['auc']:.3f}")
     print("\ntime per stage:")
     for label, seconds in result.timings_s.items():
-        print(f"  {label:<20} {seconds:7.1f} s")
-    print(f"  {'total':<20} {sum(result.timings_s.values()):7.1f} s")
+        print(f"  {label:<26} {seconds:7.1f} s")
+    print(f"  {'total':<26} {sum(result.timings_s.values()):7.1f} s")
     return 0
