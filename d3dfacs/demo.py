@@ -24,7 +24,16 @@ class DemoResult:
     store_url: str
     timings_s: dict[str, float] = field(default_factory=dict)
     splits_dir: Path | None = None
+    protocol: str = ""
     reports: dict[str, object] = field(default_factory=dict)
+
+
+def splits_protocol(subjects) -> tuple[str, int]:
+    """The demo's split: ``kfold:3`` over AUs seen in 3+ sequences, or, for a
+    preset with fewer than 3 subjects (``tiny``), ``loso`` over AUs seen in
+    as many sequences as there are subjects."""
+    n_subjects = len(subjects)
+    return ("kfold:3", 3) if n_subjects >= 3 else ("loso", max(1, n_subjects))
 
 
 def _timed(result: DemoResult, label: str, func, *args, **kwargs):
@@ -75,13 +84,15 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     result.reports["evaluate"] = _timed(
         result, "evaluate", evaluate, store.refresh(), out=out_dir / "report",
         model="default", frame_step=2, progress=progress)
-    result.splits_dir = out_dir / "splits_kfold3"
-    comparison_dir = out_dir / "splits_kfold3_landmarks"
+    result.protocol, min_count = splits_protocol(store.table("subjects"))
+    result.splits_dir = out_dir / f"splits_{result.protocol.replace(':', '')}"
     for features, directory, key, label in (
             (DEMO_FEATURES, result.splits_dir, "baseline", "model"),
-            (COMPARISON_FEATURES, comparison_dir, "comparison", "landmarks")):
+            (COMPARISON_FEATURES, Path(f"{result.splits_dir}_landmarks"), "comparison",
+             "landmarks")):
         result.reports[f"splits {key}"] = _timed(
-            result, f"splits kfold:3 ({label})", make_splits, store.refresh(), "kfold:3",
-            out=directory, features=features, frames="apex:2", min_count=3)
+            result, f"splits {result.protocol} ({label})", make_splits, store.refresh(),
+            result.protocol, out=directory, features=features, frames="apex:2",
+            min_count=min_count)
         result.reports[key] = _timed(result, f"baseline ({label})", run_baseline, directory)
     return result

@@ -46,7 +46,7 @@ def run(args) -> int:
         index=False, float_format=lambda v: f"{v:.3f}"))
     from ..demo import DEMO_FEATURES
     print(f"\nAU recognition baseline (logistic regression per AU on {DEMO_FEATURES}, "
-          f"kfold:3 subject-exclusive splits in {result.splits_dir}):")
+          f"{result.protocol} subject-exclusive splits in {result.splits_dir}):")
     print(format_table(result.reports["baseline"]))
     from ..demo import COMPARISON_FEATURES
     comparison = result.reports["comparison"].set_index("au").loc["mean"]
