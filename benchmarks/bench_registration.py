@@ -21,7 +21,7 @@ from d3dfacs.registration.synthetic import bump_field, face_landmarks, planted_s
 from d3dfacs.registration.tps import default_grid_step, dense_tps_warp, evaluate_tps, fit_tps
 from d3dfacs.registration.track import (track_aam_flow, track_aam_tps, track_lk,
                                         track_lk_tps)
-from d3dfacs.registration.warp import identity_warp, resample
+from d3dfacs.registration.warp import identity_warp, resample, resample_masked
 
 
 def timed(fn, repeat=1):
@@ -128,6 +128,41 @@ def bench_tps_speed(shapes, counts, skimage_limit):
                   f"{rbf_s / ours:7.1f} {sk_text}")
 
 
+def bench_masked_resample(shapes):
+    print("\n## Resampling a 3D image with holes (ms per frame; error mm at covered samples)")
+    print(f"{'size':>10} {'plain remap':>12} {'masked':>8} {'ratio':>6} {'scipy masked':>13} "
+          f"{'ratio':>6} {'plain max err':>14} {'masked max err':>15}")
+    for shape in shapes:
+        rows, cols = shape
+        y, x = np.mgrid[0:rows, 0:cols].astype(np.float32)
+        scale = 256.0 / rows              # a 256 mm face whatever the map size
+        xyz = np.stack([x * scale, y * scale, 400 + 0.5 * x * scale], -1).astype(np.float32)
+        rng = np.random.default_rng(0)
+        mask = np.ones(shape, bool)
+        mask[:, int(0.9 * cols):] = False
+        for cy, cx in rng.integers(0, [rows, int(0.9 * cols)], (40, 2)):
+            mask[max(cy - 4, 0):cy + 4, max(cx - 4, 0):cx + 4] = False
+        xyz[~mask] = 0
+        warp = identity_warp(shape) + rng.uniform(-0.5, 0.5, (rows, cols, 2)).astype(np.float32)
+        plain_s, plain = timed(lambda: resample(xyz, warp), repeat=3)
+        masked_s, (masked, covered) = timed(lambda: resample_masked(xyz, mask, warp), repeat=3)
+
+        def scipy_masked():     # the same normalised convolution with map_coordinates
+            coords = [warp[..., 1], warp[..., 0]]
+            weight = map_coordinates(mask.astype(np.float32), coords, order=1)
+            values = np.stack([map_coordinates(xyz[..., k], coords, order=1)
+                               for k in range(3)], -1)
+            return values / np.maximum(weight, 1e-6)[..., None]
+        scipy_s, _ = timed(scipy_masked)
+        truth = np.stack([warp[..., 0] * scale, warp[..., 1] * scale,
+                          400 + 0.5 * warp[..., 0] * scale], -1)
+        plain_err = np.linalg.norm(plain - truth, axis=-1)[covered].max()
+        masked_err = np.linalg.norm(masked - truth, axis=-1)[covered].max()
+        print(f"{rows}x{cols:<5} {1000 * plain_s:12.1f} {1000 * masked_s:8.1f} "
+              f"{masked_s / plain_s:6.2f} {1000 * scipy_s:13.0f} {scipy_s / masked_s:6.1f} "
+              f"{plain_err:14.1f} {masked_err:15.2f}")
+
+
 def bench_tps_error(shapes, counts):
     print("\n## TPS grid approximation error vs the exact spline (px), default grid step")
     print(f"{'size':>10} {'points':>6} {'step':>4} {'max':>8} {'p99':>8} "
@@ -167,6 +202,7 @@ def main(argv=None):
     bench_aam_fit((512, 640))
     bench_tps_error([(128, 160), (256, 320)] + shapes, counts)
     bench_tps_speed(shapes, counts, sk_limit)
+    bench_masked_resample(shapes)
     bench_trackers(shapes, frames)
 
 

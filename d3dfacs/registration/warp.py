@@ -105,6 +105,10 @@ def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linea
     return out.astype(dtype, copy=False)
 
 
+def _repeat(plane: np.ndarray, channels: int) -> np.ndarray:
+    return plane if channels == 1 else cv2.merge([plane] * channels)
+
+
 def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
                     min_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Resample only the covered pixels of ``image``; uncovered ones carry no weight.
@@ -140,13 +144,17 @@ def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
         raise ParameterError(f"image {image.shape} and mask {mask.shape} do not match")
     if not 0.0 < min_weight <= 1.0:
         raise ParameterError(f"min_weight must be in (0, 1], got {min_weight}")
-    weight = resample(mask.astype(np.float32), warp)
+    coverage = mask.astype(np.float32)
+    weight = resample(coverage, warp)
     covered = weight >= min_weight
-    zeroed = np.where(mask if image.ndim == 2 else mask[..., None], image, 0).astype(np.float32)
+    # cv2 arithmetic on a per-channel copy of the weights: numpy broadcasting
+    # over a last axis of 3 is several times slower at 1024x1280.
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    zeroed = cv2.multiply(np.ascontiguousarray(image, np.float32), _repeat(coverage, channels))
     summed = resample(zeroed, warp)
     inverse = np.zeros_like(weight)
     np.divide(1.0, weight, out=inverse, where=covered)
-    values = summed * (inverse if summed.ndim == 2 else inverse[..., None])
+    values = cv2.multiply(summed, _repeat(inverse, channels)).reshape(summed.shape)
     if np.issubdtype(image.dtype, np.integer):
         info = np.iinfo(image.dtype)
         values = np.clip(np.rint(values), info.min, info.max)
