@@ -11,7 +11,7 @@ PIPELINE = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global
             "sample_meshes", "procrustes", "build_model")
 
 
-#: The baseline's features: the dynamic model's shape and texture parameters,
+#: The baseline's features: the dynamic model's shape parameters b_X,
 #: as each frame's change from its sequence's neutral (the issue's baseline).
 DEMO_FEATURES = "model:default@neutral"
 #: Scored too, for comparison: the AAM-tracked landmarks, the same way.
