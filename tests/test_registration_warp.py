@@ -93,6 +93,10 @@ def test_masked_resample_never_mixes_uncovered_zeros_into_3d_samples():
     rgb = np.full((rows, cols, 3), 200, np.uint8)
     rgb_values, _ = resample_masked(rgb, mask, warp)
     assert rgb_values.dtype == np.uint8 and np.all(rgb_values[covered] == 200)
+    # Several images sharing the mask: the same as one call each.
+    (both_rgb, both_xyz), both_covered = resample_masked((rgb, xyz), mask, warp)
+    assert np.array_equal(both_rgb, rgb_values) and np.array_equal(both_xyz, values)
+    assert np.array_equal(both_covered, covered)
     with pytest.raises(ParameterError, match="min_weight"):
         resample_masked(xyz, mask, warp, min_weight=0)
 

@@ -109,8 +109,8 @@ def _repeat(plane: np.ndarray, channels: int) -> np.ndarray:
     return plane if channels == 1 else cv2.merge([plane] * channels)
 
 
-def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
-                    min_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def resample_masked(image, mask: np.ndarray, warp: np.ndarray, *,
+                    min_weight: float = 0.5):
     """Resample only the covered pixels of ``image``; uncovered ones carry no weight.
 
     Plain bilinear resampling of a 3D image mixes the 0 stored at uncovered
@@ -121,8 +121,10 @@ def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
 
     Parameters
     ----------
-    image : (rows_a, cols_a[, channels]) array
-        Frame ``a``'s values (float32 xyz in mm, uint8 RGB, ...).
+    image : (rows_a, cols_a[, channels]) array, or a tuple of them
+        Frame ``a``'s values (float32 xyz in mm, uint8 RGB, ...). A tuple
+        resamples several images that share ``mask`` (the covered weights
+        are computed once).
     mask : (rows_a, cols_a) bool
         Where ``image`` holds a value.
     warp : (rows_b, cols_b, 2) float
@@ -135,30 +137,38 @@ def resample_masked(image: np.ndarray, mask: np.ndarray, warp: np.ndarray, *,
     Returns
     -------
     values : (rows_b, cols_b[, channels]) array of ``image``'s dtype
-        0 where not covered.
+        0 where not covered; a tuple of them for a tuple ``image``.
     covered : (rows_b, cols_b) bool
     """
     mask = np.asarray(mask, bool)
-    image = np.asarray(image)
-    if image.shape[:2] != mask.shape:
-        raise ParameterError(f"image {image.shape} and mask {mask.shape} do not match")
+    images = tuple(np.asarray(i) for i in image) if isinstance(image, tuple) \
+        else (np.asarray(image),)
+    for one in images:
+        if one.shape[:2] != mask.shape:
+            raise ParameterError(f"image {one.shape} and mask {mask.shape} do not match")
     if not 0.0 < min_weight <= 1.0:
         raise ParameterError(f"min_weight must be in (0, 1], got {min_weight}")
     coverage = mask.astype(np.float32)
     weight = resample(coverage, warp)
     covered = weight >= min_weight
+    inverse = np.zeros_like(weight)
+    np.divide(1.0, weight, out=inverse, where=covered)
+    values = tuple(_normalised(one, coverage, inverse, warp) for one in images)
+    return (values if isinstance(image, tuple) else values[0]), covered
+
+
+def _normalised(image: np.ndarray, coverage: np.ndarray, inverse: np.ndarray,
+                warp: np.ndarray) -> np.ndarray:
     # cv2 arithmetic on a per-channel copy of the weights: numpy broadcasting
     # over a last axis of 3 is several times slower at 1024x1280.
     channels = 1 if image.ndim == 2 else image.shape[2]
     zeroed = cv2.multiply(np.ascontiguousarray(image, np.float32), _repeat(coverage, channels))
     summed = resample(zeroed, warp)
-    inverse = np.zeros_like(weight)
-    np.divide(1.0, weight, out=inverse, where=covered)
     values = cv2.multiply(summed, _repeat(inverse, channels)).reshape(summed.shape)
     if np.issubdtype(image.dtype, np.integer):
         info = np.iinfo(image.dtype)
         values = np.clip(np.rint(values), info.min, info.max)
-    return values.astype(image.dtype, copy=False), covered
+    return values.astype(image.dtype, copy=False)
 
 
 def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:

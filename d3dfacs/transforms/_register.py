@@ -110,10 +110,8 @@ def write_resampled(outputs, warps, textures, image3d, masks) -> None:
         warp_out[i] = warp
         # Only covered pixels contribute: the 0 stored at holes and past the
         # scan's edge must not be averaged into the samples beside them.
-        xyz, registered_mask = resample_masked(image3d[i], masks[i], warp)
-        texture_out[i], _ = resample_masked(textures[i], masks[i], warp)
-        mask_out[i] = registered_mask
-        image3d_out[i] = xyz
+        (texture_out[i], image3d_out[i]), mask_out[i] = resample_masked(
+            (textures[i], image3d[i]), masks[i], warp)
 
 
 def write_registration(inputs, outputs, result, textures, image3d, masks) -> dict:
