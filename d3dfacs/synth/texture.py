@@ -25,7 +25,7 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from ..raster import interpolate, rasterise_faces, uv_to_px
+from ..raster import rasterise_interpolate, uv_to_px
 from .face import (FaceShape, _name_key, eye_aperture, gauss, gauss2, lip_profile,
                    sigmoid)
 
@@ -332,15 +332,14 @@ def render_texture(shape: FaceShape, albedo: Albedo, uvs: np.ndarray, faces_vt: 
     (rows, cols, 3) uint8, black where no triangle covers the pixel.
     """
     rows, cols = int(resolution[0]), int(resolution[1])
-    face_index, bary = rasterise_faces(uv_to_px(uvs, (rows, cols)), faces_vt, (rows, cols))
     attrs = np.concatenate([params, normals], axis=1)
-    per_pixel = interpolate(face_index, bary, faces_v, attrs)
+    face_index, per_pixel = rasterise_interpolate(uv_to_px(uvs, (rows, cols)), faces_vt,
+                                                  faces_v, attrs, (rows, cols))
     covered = face_index >= 0
     pa, ph = per_pixel[..., 0], per_pixel[..., 1]
     map_x, map_y = albedo.param_to_px(pa, ph)
-    colour = cv2.remap(albedo.rgb, map_x.astype(np.float32), map_y.astype(np.float32),
-                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     mx, my = map_x.astype(np.float32), map_y.astype(np.float32)
+    colour = cv2.remap(albedo.rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     opening = min(1.0, sum(weights.get(c, 0.0) * k for c, k in MOUTH_OPENING.items()))
     if opening > 0.02:
         teeth = cv2.remap(albedo.wrinkles["teeth"], mx, my, cv2.INTER_LINEAR,
