@@ -533,7 +533,8 @@ def _copy_prefix(parent, item: _Item, files: Mapping[str, int], dst_zarr: str, d
 
 # -- plain files ------------------------------------------------------------------
 
-def _sha256(path: str) -> str:
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in ``COPY_BUFFER_BYTES`` blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(COPY_BUFFER_BYTES), b""):
@@ -672,7 +673,7 @@ def _manifest_row(sequence, stage: Stage, step: str, relative: str, target: str,
                   frame=None, frame_index=None) -> dict:
     return {"sequence_id": sequence.sequence_id, "subject": sequence.subject,
             "combo": sequence.combo, "frame": frame, "frame_index": frame_index,
-            "path": relative.replace(os.sep, "/"), "sha256": _sha256(target),
+            "path": relative.replace(os.sep, "/"), "sha256": sha256_file(target),
             "bytes": os.path.getsize(target), "stage": stage.text, "step": step,
             "source_array_path": source}
 

@@ -41,6 +41,7 @@ import pyarrow.parquet as pq
 from .errors import InputError, ParameterError, SchemaError
 from .facs import vocabulary
 from .features import FeatureSource, parse_feature_source
+from .materialise import sha256_file
 
 FORMAT = "d3dfacs-splits"
 FORMAT_VERSION = 1
@@ -653,14 +654,6 @@ def _label_types(labels: pd.DataFrame) -> dict[str, pa.DataType]:
     return types
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _command(store_url: str, protocol: Protocol, fixed, aus, min_count, include_ad,
              include_eye_head, frames: FrameRule, features, seed) -> str:
     parts = ["d3dfacs", "splits", store_url]
@@ -831,9 +824,9 @@ def write_splits(result: SplitResult, out, store, protocol: Protocol, rule: Fram
         "features": feature_info, "skipped_sequences": list(result.skipped),
     }
     (out / "splits.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    files = {name: _sha256(out / name) for name in FILES if (out / name).exists()}
+    files = {name: sha256_file(out / name) for name in FILES if (out / name).exists()}
     (out / "README.md").write_text(_readme(result, protocol, rule, source, store, files))
-    files["README.md"] = _sha256(out / "README.md")
+    files["README.md"] = sha256_file(out / "README.md")
     result.out, result.files = out, files
     check_splits(out)
 
