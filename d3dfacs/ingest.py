@@ -542,47 +542,6 @@ def content_hash(spec: SequenceSpec, checksums: dict[str, str]) -> str:
     return hashlib.sha256(json.dumps(document, sort_keys=True).encode()).hexdigest()
 
 
-def _nth_record_line(path: Path, keyword: str, index: int) -> int | None:
-    """1-based line of the ``index``-th (0-based) record starting with ``keyword``."""
-    count = 0
-    token = keyword.encode() + b" "
-    with open(path, "rb") as f:
-        for number, line in enumerate(f, start=1):
-            if line.lstrip().startswith(token):
-                if count == index:
-                    return number
-                count += 1
-    return None
-
-
-def _check_mesh(mesh, path: Path, rel: str) -> None:
-    """NaN coordinates and out-of-range indices, located by line."""
-    vertices = np.asarray(mesh.vertices)
-    bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
-    if bad.size:
-        raise InputError(f"vertex {bad[0] + 1} has a non-finite coordinate "
-                         f"{vertices[bad[0]].tolist()}", rel, line=_nth_record_line(path, "v", bad[0]))
-    uvs = getattr(mesh, "uvs", None)
-    if uvs is not None and len(uvs):
-        bad = np.flatnonzero(~np.isfinite(np.asarray(uvs)).all(axis=1))
-        if bad.size:
-            raise InputError(f"texture coordinate {bad[0] + 1} is not finite", rel,
-                             line=_nth_record_line(path, "vt", bad[0]))
-    faces = np.asarray(mesh.faces_v if hasattr(mesh, "faces_v") else mesh.faces)
-    for label, indices, limit in (("vertex", faces, len(vertices)),
-                                  ("texture-coordinate", getattr(mesh, "faces_vt", None),
-                                   0 if uvs is None else len(uvs))):
-        if indices is None:
-            continue
-        indices = np.asarray(indices)
-        bad = np.flatnonzero(((indices < 0) | (indices >= limit)).any(axis=1))
-        if bad.size:
-            value = indices[bad[0]][(indices[bad[0]] < 0) | (indices[bad[0]] >= limit)][0]
-            raise InputError(f"face {bad[0] + 1} uses {label} {int(value) + 1}, but there are "
-                             f"only {limit}", rel,
-                             line=_nth_record_line(path, "f", bad[0]) if path.suffix == ".obj" else None)
-
-
 def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
     """Read, validate and write one sequence's arrays (a task; never commits).
 
@@ -709,7 +668,6 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
     for index, files in enumerate(spec.frames):
         mesh_path = raw / files.mesh
         mesh = read_obj(mesh_path, source=files.mesh)
-        _check_mesh(mesh, mesh_path, files.mesh)
         fv = np.asarray(mesh.faces_v, dtype=np.int32)
         fvt = fv if mesh.faces_vt is None else np.asarray(mesh.faces_vt, dtype=np.int32)
         image = read_bmp(raw / files.texture, source=files.texture,
@@ -763,7 +721,6 @@ def _write_flame(store, group, spec, raw, checksums, arrays) -> list[dict]:
     for index, files in enumerate(spec.frames):
         path = raw / files.mesh
         mesh = read_ply(path, source=files.mesh)
-        _check_mesh(mesh, path, files.mesh)
         mesh_faces = np.asarray(mesh.faces, dtype=np.int32)
         if faces is None:
             faces = mesh_faces
