@@ -196,7 +196,8 @@ def vector_width(store, source: FeatureSource, paths: dict[str, list[str]]) -> i
     return next(iter(widths)) if widths else 0
 
 
-def iter_vector_blocks(store, source: FeatureSource, labels: pd.DataFrame
+def iter_vector_blocks(store, source: FeatureSource, labels: pd.DataFrame,
+                       paths: dict[str, list[str]] | None = None
                        ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Feature rows of ``labels``, one sequence at a time.
 
@@ -208,6 +209,9 @@ def iter_vector_blocks(store, source: FeatureSource, labels: pd.DataFrame
     labels : DataFrame
         With ``sequence_id`` and ``frame_index``; its row order is the order
         of the output rows.
+    paths : dict, optional
+        ``array_paths(store, source, ...)`` for the sequences of ``labels``,
+        if the caller already has them.
 
     Yields
     ------
@@ -219,11 +223,12 @@ def iter_vector_blocks(store, source: FeatureSource, labels: pd.DataFrame
     if source.is_reference:
         raise ParameterError(f"features {source}: a reference source has no vector rows")
     counts = frame_counts(store)
-    paths = array_paths(store, source, labels["sequence_id"].unique())
-    positions = np.arange(len(labels), dtype=np.int64)
-    for sequence_id, index in labels.groupby("sequence_id", sort=True).indices.items():
-        rows = positions[index]
-        frame_index = labels["frame_index"].to_numpy()[index].astype(np.int64)
+    if paths is None:
+        paths = array_paths(store, source, labels["sequence_id"].unique())
+    frame_indices = labels["frame_index"].to_numpy()
+    for sequence_id, rows in labels.groupby("sequence_id", sort=True).indices.items():
+        rows = rows.astype(np.int64, copy=False)
+        frame_index = frame_indices[rows].astype(np.int64)
         parts = []
         for path in paths[sequence_id]:
             array = _open(store, path, counts[sequence_id], sequence_id)
@@ -296,16 +301,15 @@ def read_references(store, references: pd.DataFrame) -> np.ndarray:
     """
     if len(references) == 0:
         return np.zeros((0,), dtype=np.float32)
-    order = np.arange(len(references))
     out = None
-    arrays = {}
+    frame_indices = references["frame_index"].to_numpy()
     for path, index in references.groupby("array_path", sort=True).indices.items():
-        array = arrays.setdefault(path, store.open_array(path))
-        block = _take(array, references["frame_index"].to_numpy()[index].astype(np.int64))
+        array = store.open_array(path)
+        block = _take(array, frame_indices[index].astype(np.int64))
         if out is None:
             out = np.empty((len(references),) + block.shape[1:], dtype=block.dtype)
         elif block.shape[1:] != out.shape[1:]:
             raise SchemaError(f"features: {path!r} frames are {block.shape[1:]}, other "
                               f"sequences' {out.shape[1:]}; stack them per sequence instead")
-        out[order[index]] = block
+        out[index] = block
     return out

@@ -845,7 +845,7 @@ def _write_features(store, source: FeatureSource, labels: pd.DataFrame, out: Pat
     # Written through a memory map one sequence at a time: bounded memory.
     matrix = np.lib.format.open_memmap(out / "features.npy", mode="w+", dtype=np.float32,
                                        shape=(len(labels), width))
-    for rows, block in feat.iter_vector_blocks(store, source, labels):
+    for rows, block in feat.iter_vector_blocks(store, source, labels, paths):
         matrix[rows] = block
     matrix.flush()
     del matrix
