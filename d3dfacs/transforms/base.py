@@ -87,9 +87,20 @@ def one_frame_chunks(shape, params) -> dict:
     return {"chunks": (1,) + tuple(shape[1:])}
 
 
+#: Frames per chunk of per-frame mesh arrays; writers fill whole blocks of
+#: this many frames, since writing one frame re-encodes its whole chunk.
+FRAME_BLOCK = 64
+
+
 def frame_block_chunks(shape, params) -> dict:
-    """``array_kwargs`` for per-frame meshes: blocks of up to 64 frames."""
-    return {"chunks": (min(64, shape[0]),) + tuple(shape[1:])}
+    """``array_kwargs`` for per-frame meshes: blocks of up to :data:`FRAME_BLOCK` frames."""
+    return {"chunks": (min(FRAME_BLOCK, shape[0]),) + tuple(shape[1:])}
+
+
+def frame_blocks(n_frames: int):
+    """``slice`` objects covering ``range(n_frames)`` chunk by chunk."""
+    return [slice(start, min(start + FRAME_BLOCK, n_frames))
+            for start in range(0, n_frames, FRAME_BLOCK)]
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..procrustes import remove_pose, robust_procrustes
-from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks,
+from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
 from .register_global import METHODS
 from .sample_meshes import meshes_step
@@ -48,8 +48,8 @@ class Procrustes(AggregateTransform):
             n = array.shape[0]
             poses = gpa.poses[start:start + n]
             aligned = sink.create("vertices_mm", array.shape)
-            for i in range(n):
-                aligned[i] = remove_pose(np.asarray(array[i], np.float64)[None], poses[i:i + 1])[0]
+            for block in frame_blocks(n):
+                aligned[block] = remove_pose(np.asarray(array[block], np.float64), poses[block])
             sink.create("pose", poses.shape)[...] = poses
             before, after = gpa.rms_before_mm[start:start + n], gpa.rms_after_mm[start:start + n]
             sink.create("rms_before_mm", before.shape)[...] = before

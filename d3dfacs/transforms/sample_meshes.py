@@ -16,7 +16,8 @@ from scipy import ndimage
 
 from ..errors import ParameterError
 from ..raster import px_to_uv
-from .base import OutputSpec, Param, Transform, frame_block_chunks, whole_array_chunks
+from .base import (OutputSpec, Param, Transform, frame_block_chunks, frame_blocks,
+                   whole_array_chunks)
 from .register_global import METHODS, default_template, global_step
 
 
@@ -105,13 +106,19 @@ class SampleMeshes(Transform):
         vertices = outputs.create("vertices_mm", (n, len(grid_px), 3))
         colours = outputs.create("colours", (n, len(grid_px), 3))
         filled = np.zeros((n, len(grid_px)), bool)
-        for i in range(n):
-            frame_mask = mask[i]
-            near_y, near_x = nearest_fill_indices(frame_mask)
-            sy, sx = near_y[gy, gx], near_x[gy, gx]
-            filled[i] = ~frame_mask[gy, gx]
-            vertices[i] = image3d[i][sy, sx]
-            colours[i] = texture[i][sy, sx]
+        for block in frame_blocks(n):
+            frames = range(block.start, block.stop)
+            block_vertices = np.empty((len(frames), len(grid_px), 3), vertices.dtype)
+            block_colours = np.empty((len(frames), len(grid_px), 3), colours.dtype)
+            for j, i in enumerate(frames):
+                frame_mask = mask[i]
+                near_y, near_x = nearest_fill_indices(frame_mask)
+                sy, sx = near_y[gy, gx], near_x[gy, gx]
+                filled[i] = ~frame_mask[gy, gx]
+                block_vertices[j] = image3d[i][sy, sx]
+                block_colours[j] = texture[i][sy, sx]
+            vertices[block] = block_vertices
+            colours[block] = block_colours
         outputs.create("filled", filled.shape)[...] = filled
         outputs.create("faces", faces.shape)[...] = faces
         outputs.create("grid_px", grid_px.shape)[...] = grid_px
