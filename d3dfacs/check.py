@@ -363,7 +363,7 @@ def _quarantine(store: Store, problems: Iterable[Problem], report: CheckReport) 
             store.fs.mv(source, store._path("zarr", QUARANTINE, stamp, prefix), recursive=True)
             report.repaired.append(f"moved zarr/{prefix} to zarr/{QUARANTINE}/{stamp}/{prefix}")
         moved.add(prefix)
-    tables = {name: store.table(name) for name in TABLE_NAMES}
+    tables = {name: store.table(name) for name in TABLE_NAMES if name != "subjects"}
     updates = {}
     if bad_sequences:
         for name in ("sequences", "frames", "au_codes", "annotations", "derived"):

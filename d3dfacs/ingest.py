@@ -240,9 +240,10 @@ def _files_by_frame(folder: Path, pattern: re.Pattern, exts: set[str],
     clashes = []
     if not folder.is_dir():
         return found, clashes
-    if raw is not None and escapes(folder, raw) is not None:
+    target = None if raw is None else escapes(folder, raw)
+    if target is not None:
         if escaped is not None:
-            escaped.append((folder, escapes(folder, raw)))
+            escaped.append((folder, target))
         return found, clashes
     for path in sorted(folder.iterdir()):
         matched = _match(pattern, path.name)
@@ -318,8 +319,9 @@ def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
     path = raw / "facs_coding.csv"
     if not path.exists():
         return {}, [], {}
-    if escapes(path, raw) is not None:
-        return {}, [_error_row(f"links outside the RAW tree (to {escapes(path, raw)}); not read",
+    target = escapes(path, raw)
+    if target is not None:
+        return {}, [_error_row(f"links outside the RAW tree (to {target}); not read",
                                "coding_sheet", path="facs_coding.csv")], {}
     from .io.coding_sheet import read_coding_sheet
     table, problems = read_coding_sheet(path)

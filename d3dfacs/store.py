@@ -107,8 +107,7 @@ def check_relative_path(path: str, what: str, source: str = "") -> str:
     return text
 
 
-def default_chunks(shape: Sequence[int], dtype: np.dtype,
-                   dimension_names: Sequence[str] = ()) -> tuple[int, ...]:
+def default_chunks(shape: Sequence[int], dtype: np.dtype) -> tuple[int, ...]:
     """Chunk shape of the store's arrays: whole rows of the leading axis.
 
     A chunk holds as many leading-axis rows (frames, vertices, faces) as fit
@@ -722,7 +721,7 @@ class Store:
         if len(dimension_names) != len(shape):
             raise ParameterError(f"{name}: {len(dimension_names)} dimension names for "
                                  f"{len(shape)} dimensions")
-        chunks = tuple(chunks) if chunks is not None else default_chunks(shape, dtype, dimension_names)
+        chunks = tuple(chunks) if chunks is not None else default_chunks(shape, dtype)
         # The prefix is fresh (begin_prefix erased it): no delete-first.
         return group.create_array(name, shape=tuple(int(s) for s in shape), dtype=dtype,
                                   chunks=chunks, compressors=default_compressor(dtype, dimension_names),
@@ -792,7 +791,7 @@ class Store:
             specs.append(dict(
                 name=name, shape=data.shape, dtype=data.dtype,
                 chunks=tuple(chunk) if chunk is not None else default_chunks(
-                    data.shape, data.dtype, dimension_names),
+                    data.shape, data.dtype),
                 compressors=default_compressor(data.dtype, dimension_names),
                 dimension_names=tuple(dimension_names), attributes=dict(array_attrs or {}),
                 fill_value=0, data=data))

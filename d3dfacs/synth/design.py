@@ -186,12 +186,3 @@ def paper_design(seed: int = 0) -> pd.DataFrame:
         string), ``n_codes``.
     """
     return _design(int(seed)).copy()
-
-
-def au_totals(design: pd.DataFrame) -> pd.Series:
-    """Occurrences of each code in a design (once per sequence), by code."""
-    counts: dict[int, int] = {}
-    for folder in design["sequence"]:
-        for code in _key(folder):
-            counts[code] = counts.get(code, 0) + 1
-    return pd.Series(counts).sort_index()

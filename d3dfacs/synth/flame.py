@@ -78,7 +78,7 @@ def residual_pose(head_pose: np.ndarray, fraction: float = RESIDUAL_MOTION) -> n
 
 
 def write_flame_sequence(root: Path, shape, seed: int, subject: str, folder: str,
-                         plan: SequencePlan, laterality, with_groundtruth: bool, bar) -> float:
+                         plan: SequencePlan, laterality, with_groundtruth: bool) -> float:
     """Write ``<Subject>/<combo>/<combo>_<NNN>.ply`` for every frame (metres).
 
     Returns the vertex count per frame (always 5023).
@@ -114,6 +114,4 @@ def write_flame_sequence(root: Path, shape, seed: int, subject: str, folder: str
                 "au_activation": np.array([weights[int(c)] for c in codes], dtype=np.float32),
                 "frame": np.int32(number),
             })
-        if bar is not None:
-            bar.update(1)
     return float(FLAME_N_VERTICES)

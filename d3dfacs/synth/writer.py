@@ -339,10 +339,10 @@ def _sequence_task(task) -> float:
     shape = _subject(subject, seed)
     if format == "obj":
         return _write_obj_sequence(Path(root), shape, seed, subject, folder, plan_s, laterality,
-                                   n_vert, res, with_gt, None)
+                                   n_vert, res, with_gt)
     from .flame import write_flame_sequence
     return write_flame_sequence(Path(root), shape, seed, subject, folder, plan_s, laterality,
-                                with_gt, None)
+                                with_gt)
 
 
 def _run_sequences(tasks, workers: int, bar):
@@ -368,7 +368,7 @@ def frame_stem(folder: str, frame_number: int) -> str:
 
 
 def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: SequencePlan, laterality,
-                        n_vertices, resolution, with_groundtruth, bar) -> float:
+                        n_vertices, resolution, with_groundtruth) -> float:
     seq_dir = root / subject / folder
     seq_dir.mkdir(parents=True, exist_ok=True)
     gt_dir = root / "groundtruth" / subject / folder
@@ -399,8 +399,6 @@ def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: Sequence
             sigma = ANNOTATOR_NOISE_PX * resolution[1] / 1280.0
             write_pts(ann_dir / f"{stem}.pts",
                       frame.landmarks_px + noise_rng.normal(0.0, sigma, frame.landmarks_px.shape))
-        if bar is not None:
-            bar.update(1)
     return float(np.mean(n_vertices_written))
 
 
