@@ -115,7 +115,7 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
         ``n_test_pos``, ``n_test``, ``n_folds`` (folds where F1 is defined).
         ``attrs["per_fold"]`` holds the per-fold table.
     """
-    from .splits import load_labelled, read_meta
+    from .splits import open_labelled, read_meta
     directory = Path(directory)
     meta = read_meta(directory)
     if meta.get("features") is None:
@@ -127,9 +127,10 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
     unknown = sorted(set(chosen) - set(meta["folds"]))
     if unknown:
         raise ParameterError(f"{directory}: no folds {unknown}; folds are {meta['folds']}")
+    folder = open_labelled(directory, store=store)
     rows = []
     for fold in chosen:
-        X_train, train, X_test, test = load_labelled(directory, fold, store=store)
+        X_train, train, X_test, test = folder.fold(fold)
         y_train = train[columns].to_numpy(np.int8)
         y_test = test[columns].to_numpy(np.int8)
         scores = fit_fold(X_train, y_train, X_test, sample_weight=train["weight"].to_numpy(),

@@ -919,6 +919,11 @@ def _split_subjects(directory: Path, fold: int, split: str) -> set[str]:
     if split not in ("train", "test"):
         raise ParameterError(f"split must be 'train' or 'test', not {split!r}")
     splits = pq.read_table(directory / "splits.parquet").to_pandas()
+    return _fold_subjects(splits, directory, fold, split)
+
+
+def _fold_subjects(splits: pd.DataFrame, directory: Path, fold: int, split: str) -> set[str]:
+    """Subjects of one fold's train or test side, from ``splits.parquet``'s table."""
     if fold not in set(splits["fold"]):
         raise ParameterError(f"{directory}: no fold {fold}; folds are "
                              f"{sorted(set(splits['fold'].tolist()))}")
@@ -971,16 +976,57 @@ def load_labelled(directory, fold: int = 0, *, store=None
     train, test : DataFrame
         The matching rows of ``labels.parquet`` (original row number as index).
     """
+    return open_labelled(directory, store=store).fold(fold)
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledFolder:
+    """A splits folder's fold-independent parts, read once for many folds.
+
+    Attributes
+    ----------
+    directory : Path
+    meta : dict
+        ``splits.json``.
+    labels : DataFrame
+        ``labels.parquet``.
+    splits : DataFrame
+        ``splits.parquet``.
+    """
+
+    directory: Path
+    meta: dict
+    labels: pd.DataFrame
+    splits: pd.DataFrame
+    features: _Features = field(repr=False)
+
+    def fold(self, fold: int) -> tuple[np.ndarray, pd.DataFrame, np.ndarray, pd.DataFrame]:
+        """``(X_train, train, X_test, test)`` of one fold; see :func:`load_labelled`."""
+        out = []
+        for split in ("train", "test"):
+            subjects = _fold_subjects(self.splits, self.directory, fold, split)
+            part = self.labels[self.labels["subject"].isin(subjects)]
+            out += [self.features.rows(part.index.to_numpy()), part]
+        return out[0], out[1], out[2], out[3]
+
+
+def open_labelled(directory, *, store=None) -> LabelledFolder:
+    """Read a folder's metadata, labels, splits and features handle once.
+
+    Parameters
+    ----------
+    directory : path
+        A folder written by :func:`make_splits`.
+    store : Store, optional
+        For reference features; default: open the store URL recorded in
+        ``splits.json``.
+    """
     directory = Path(directory)
     meta = read_meta(directory)
     labels = pq.read_table(directory / "labels.parquet").to_pandas()
     features = _Features(directory, meta, store)
-    out = []
-    for split in ("train", "test"):
-        subjects = _split_subjects(directory, fold, split)
-        part = labels[labels["subject"].isin(subjects)]
-        out += [features.rows(part.index.to_numpy()), part]
-    return out[0], out[1], out[2], out[3]
+    splits = pq.read_table(directory / "splits.parquet").to_pandas()
+    return LabelledFolder(directory, meta, labels, splits, features)
 
 
 def load(directory, fold: int = 0, *, store=None
