@@ -263,11 +263,11 @@ def lineage(store, array_path: str, *, follow_parent: bool = True) -> list[dict]
 
 # -- selection and readiness ------------------------------------------------------
 
-def _open(store, mode: str = "r"):
+def _open(store):
     from .store import Store
     if isinstance(store, Store):
         return store
-    return Store.open(store, mode=mode)
+    return Store.open(store, mode="r")
 
 
 def _query(where, any_of, none_of, subject) -> dict:
@@ -363,7 +363,6 @@ class _Item:
     sequence_id: str
     step: str
     prefix: str
-    derived_row: bool
 
 
 def _plan_items(parent, stage: Stage, selection: pd.DataFrame) -> tuple[list[_Item], pa.Table]:
@@ -379,11 +378,11 @@ def _plan_items(parent, stage: Stage, selection: pd.DataFrame) -> tuple[list[_It
     items = []
     for sequence in selection.itertuples():
         if stage.raw:
-            items.append(_Item(sequence.sequence_id, RAW_STEP, str(sequence.array_prefix), False))
+            items.append(_Item(sequence.sequence_id, RAW_STEP, str(sequence.array_prefix)))
         for step in steps:
             prefix = by_key.get((sequence.sequence_id, step))
             if prefix:
-                items.append(_Item(sequence.sequence_id, step, prefix, True))
+                items.append(_Item(sequence.sequence_id, step, prefix))
     # A selection-wide output (the Procrustes mean) goes with its per-sequence rows.
     present = {step for _, step in by_key}
     aggregate = derived.filter(pc.and_(pc.equal(derived["sequence_id"], "*"),
@@ -392,7 +391,7 @@ def _plan_items(parent, stage: Stage, selection: pd.DataFrame) -> tuple[list[_It
                                            pa.string()))))
     aggregate = aggregate.filter(pc.equal(aggregate["status"], "done"))
     for row in aggregate.to_pylist():
-        items.append(_Item("*", row["step"], row["array_path"], True))
+        items.append(_Item("*", row["step"], row["array_path"]))
     return items, pa.concat_tables([rows, aggregate])
 
 
@@ -865,13 +864,16 @@ def _write_files(parent, stage: Stage, selection, items, record, partial: Path, 
     groups = _by_sequence(items)
     frames = parent.table("frames")
     total = 0
-    for item in items:
-        if item.sequence_id == "*":
-            continue
-        if fmt == "npz":
-            total += sum(a.nbytes for _, a in _sequence_arrays(parent, [item]))
-        elif item.step in stage.mesh_steps:
-            total += parent.open_array(f"{item.prefix}/vertices_mm").nbytes
+    # npz: each sequence's arrays are opened once, to size the bar and to write.
+    npz_arrays: dict[str, list[tuple[str, Any]]] = {}
+    if fmt == "npz":
+        for sequence_id in dict.fromkeys(selection["sequence_id"]):
+            npz_arrays[sequence_id] = _sequence_arrays(parent, groups.get(sequence_id, []))
+            total += sum(a.nbytes for _, a in npz_arrays[sequence_id])
+    else:
+        for item in items:
+            if item.sequence_id != "*" and item.step in stage.mesh_steps:
+                total += parent.open_array(f"{item.prefix}/vertices_mm").nbytes
     rows: list[dict] = []
     with _progress(total, f"materialise {stage.text} as {fmt}", progress) as bar:
         for done, sequence in enumerate(selection.itertuples(), start=1):
@@ -880,7 +882,7 @@ def _write_files(parent, stage: Stage, selection, items, record, partial: Path, 
                 relative = os.path.join(str(sequence.subject), f"{sequence.folder}.npz")
                 target = os.path.join(partial, relative)
                 os.makedirs(os.path.dirname(target), exist_ok=True)
-                arrays = _sequence_arrays(parent, mine)
+                arrays = npz_arrays[sequence.sequence_id]
                 write_npz_streaming(target, arrays, bar)
                 report.arrays += len(arrays)
                 rows.append(_manifest_row(sequence, stage, ";".join(i.step for i in mine),
