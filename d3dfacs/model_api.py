@@ -13,6 +13,7 @@ from .model import resynthesis_report, resynthesise
 def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.ndarray, str]:
     """``b_X(t)`` of a sequence under a model, and the model's aligned-mesh step."""
     from .transforms.build_model import model_step
+    from .transforms.procrustes import procrustes_step
     derived = store.table("derived")
     row = derived[(derived["sequence_id"] == sequence_id)
                   & (derived["step"] == model_step(model_name)) & (derived["status"] == "done")]
@@ -20,7 +21,7 @@ def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.nd
         raise ParameterError(f"{sequence_id} has no parameters under model {model_name!r}")
     import json
     method = json.loads(row.iloc[0]["params_json"])["method"]
-    return store.open_array(f"{row.iloc[0]['array_path']}/b_shape")[...], f"procrustes_{method}"
+    return store.open_array(f"{row.iloc[0]['array_path']}/b_shape")[...], procrustes_step(method)
 
 
 def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
@@ -38,10 +39,11 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
     from .io.obj import write_obj
     from .io.ply import write_ply
     from .transforms.build_model import open_model
-    model = open_model(store, model_name)
+    full_model = open_model(store, model_name)
     b_t, aligned_step = sequence_parameters(store, model_name, sequence_id)
+    model = full_model
     if n_components is not None:
-        model = model.truncate(n_components)
+        model = full_model.truncate(n_components)
         b_t = b_t[:, :n_components]
     meshes = resynthesise(model, b_t)
     out = Path(out_dir)
@@ -58,6 +60,7 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
             write_ply(path, mesh, model.faces)
         written.append(path)
     derived = store.table("derived")
-    row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)]
+    row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)
+                  & (derived["status"] == "done")]
     aligned = store.open_array(f"{row.iloc[0]['array_path']}/vertices_mm")[...]
-    return written, resynthesis_report(open_model(store, model_name), aligned)
+    return written, resynthesis_report(full_model, aligned)

@@ -83,6 +83,24 @@ def iter_blocks(source, block_size: int = 256) -> Blocks:
     return blocks
 
 
+def concatenated_blocks(sources, block_size: int = 256) -> Blocks:
+    """:func:`iter_blocks` over several arrays' rows, one array after another.
+
+    Parameters
+    ----------
+    sources : sequence of numpy or zarr arrays
+        Each sliceable along its first axis (e.g. one sequence's frames).
+    block_size : int
+        Rows per block; a block never spans two arrays.
+    """
+    readers = [iter_blocks(source, block_size) for source in sources]
+
+    def blocks() -> Iterator[np.ndarray]:
+        for reader in readers:
+            yield from reader()
+    return blocks
+
+
 @dataclass
 class PCAResult:
     """A PCA basis (the paper's eq. 3 ``x = mean + Pᵀ b`` with P's rows here).

@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
-from ..model import build_model, learn_au_displacements, load_model
+from ..model import build_model, learn_au_displacements, load_model, save_model
+from ..pca import concatenated_blocks
 from .base import AGGREGATE_ID, AggregateTransform, OutputSpec, Param, whole_array_chunks
 from .procrustes import procrustes_step
 from .register_global import METHODS
@@ -24,15 +25,6 @@ MODEL_PREFIX = "model_"
 
 def model_step(name: str) -> str:
     return f"{MODEL_PREFIX}{name}"
-
-
-def _blocks(arrays, transform=None, block_size: int = 256):
-    def blocks():
-        for array in arrays:
-            for start in range(0, array.shape[0], block_size):
-                block = np.asarray(array[start:start + block_size], np.float32)
-                yield block.reshape(len(block), -1)
-    return blocks
 
 
 def _peak_position(source) -> int:
@@ -68,7 +60,7 @@ class BuildModel(AggregateTransform):
         first = inputs[0]
         trained_on = [(i.spec.sequence_id, int(f)) for i in inputs for f in i.frames]
         model = build_model(
-            _blocks(shapes), _blocks(colours) if params["texture"] else None,
+            concatenated_blocks(shapes), concatenated_blocks(colours) if params["texture"] else None,
             first.array(step, "faces")[...], first.array(step, "uv_grid")[...].astype(np.float64),
             trained_on, n_components=params["n_components"] or None,
             n_texture_components=params["n_components"] or None,
@@ -87,7 +79,6 @@ class BuildModel(AggregateTransform):
             summaries.append({"n_frames": int(len(b_shape))})
         if len(inputs) >= 2:
             model = model.with_au_basis(_au_basis(model, inputs, trajectories))
-        from ..model import save_model
         save_model(model, group)
         overall = {"n_frames": len(trained_on), "n_sequences": len(inputs),
                    "n_vertices": model.n_vertices, "shape_components": model.shape.n_components,

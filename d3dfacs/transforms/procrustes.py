@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..pca import concatenated_blocks
 from ..procrustes import remove_pose, robust_procrustes
 from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
@@ -19,15 +20,6 @@ from .sample_meshes import meshes_step
 
 def procrustes_step(method: str) -> str:
     return f"procrustes_{method}"
-
-
-def _concatenated_blocks(arrays, block_size: int = 256):
-    """A callable giving a fresh iterator over the frames of several arrays."""
-    def blocks():
-        for array in arrays:
-            for start in range(0, array.shape[0], block_size):
-                yield np.asarray(array[start:start + block_size], np.float64)
-    return blocks
 
 
 class Procrustes(AggregateTransform):
@@ -40,7 +32,7 @@ class Procrustes(AggregateTransform):
     def compute_all(self, store, inputs, outputs, group, params):
         step = meshes_step(params["method"])
         meshes = [i.array(step, "vertices_mm") for i in inputs]
-        gpa, weights = robust_procrustes(_concatenated_blocks(meshes), scaling=params["scaling"],
+        gpa, weights = robust_procrustes(concatenated_blocks(meshes), scaling=params["scaling"],
                                          max_iter=params["max_iter"],
                                          rigid_fraction=params["rigid_fraction"])
         summaries, start = [], 0
