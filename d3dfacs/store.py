@@ -655,8 +655,12 @@ class Store:
 
     def visible_prefixes(self) -> set[str]:
         """Array prefixes the current catalogue refers to."""
-        paths = set(self.arrow_table("sequences").column("array_prefix").to_pylist())
-        paths |= {p for p in self.arrow_table("derived").column("array_path").to_pylist() if p}
+        return self._referenced_prefixes(self._manifest)
+
+    def _referenced_prefixes(self, manifest: Mapping) -> set[str]:
+        """Array prefixes the catalogue version ``manifest`` refers to."""
+        paths = set(self._load(manifest, "sequences").column("array_prefix").to_pylist())
+        paths |= {p for p in self._load(manifest, "derived").column("array_path").to_pylist() if p}
         return paths
 
     def prefix_is_complete(self, prefix: str) -> bool:
@@ -848,8 +852,7 @@ class Store:
                         self.fs.rm(self._path("catalog", name), recursive=True)
             referenced: set[str] = set()
             for manifest in manifests:
-                referenced |= set(self._load(manifest, "sequences").column("array_prefix").to_pylist())
-                referenced |= {p for p in self._load(manifest, "derived").column("array_path").to_pylist() if p}
+                referenced |= self._referenced_prefixes(manifest)
             cutoff = _now().timestamp() - grace_seconds
             for prefix in self._array_prefixes():
                 if any(prefix == r or r.startswith(prefix + "/") for r in referenced):
