@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import pytest
 
+#: Every pipeline step, in order: the demo's own list.
+from d3dfacs.demo import PIPELINE as PIPELINE_STEPS
+
 
 @pytest.fixture(scope="session")
 def tiny_corpus_factory(tmp_path_factory):
@@ -42,8 +45,6 @@ def tiny_corpus(tiny_corpus_factory):
 PIPELINE_CORPUS = dict(preset="small", seed=0, subjects=2,
                        sequences=["26", "12+10", "1+4+15", "9+10+25"],
                        n_frames=14, resolution=(256, 320), n_vertices=4000)
-PIPELINE_STEPS = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "register_global",
-                  "sample_meshes", "procrustes", "build_model")
 
 
 @pytest.fixture(scope="session")
