@@ -20,7 +20,9 @@ def configure(parser) -> None:
     add_store_arguments(parser)
     parser.add_argument("--out", required=True, metavar="REPORT_DIR",
                         help="report folder (report.md, CSV, Parquet, PNG)")
-    parser.add_argument("--methods", default="lk,lk_tps,aam_tps,aam_flow",
+    # None: evaluate() takes every method of evaluation.sources.METHODS (not imported
+    # here, so building the parser stays fast).
+    parser.add_argument("--methods", default=None,
                         help="comma-separated Step-2 methods (default all four)")
     parser.add_argument("--where", default=None, metavar="FACS",
                         help="only sequences coded with all of these codes, e.g. '12+25'")
