@@ -108,11 +108,11 @@ def registration_residual(neutral: np.ndarray, frame: np.ndarray, warp: np.ndarr
 
 
 def _finish(frames, neutral_index, warps, landmarks, method, converged=None,
-            reinitialised=None, fit_residual=None) -> TrackResult:
+            reinitialised=None, fit_residual=None, fold_region=None) -> TrackResult:
     n = len(frames)
     residual = np.array([registration_residual(frames[neutral_index], frames[i], warps[i])
                          for i in range(n)], np.float32)
-    folds = np.array([count_folds(w) for w in warps], np.int32)
+    folds = np.array([count_folds(w, mask=fold_region) for w in warps], np.int32)
     return TrackResult(
         warps=warps, landmarks=None if landmarks is None else np.asarray(landmarks, np.float32),
         residual=residual, folds=folds,
@@ -127,7 +127,7 @@ def _finish(frames, neutral_index, warps, landmarks, method, converged=None,
 def track_lk(frames, neutral_index: int = 0, initial_landmarks: np.ndarray | None = None, *,
              landmarks_index: int = 0, step: int = 4, window: int = 15, levels: int = 3,
              smooth_px: float = 4.0, temporal_radius: int = 1,
-             min_eigenvalue: float = 1e-4) -> TrackResult:
+             min_eigenvalue: float = 1e-4, fold_region: np.ndarray | None = None) -> TrackResult:
     """The paper's concatenated LK method.
 
     Parameters
@@ -139,6 +139,9 @@ def track_lk(frames, neutral_index: int = 0, initial_landmarks: np.ndarray | Non
         sequence along the pairwise flow.
     step, window, levels, smooth_px, temporal_radius, min_eigenvalue
         See :func:`~.flow.dense_lk` and :func:`~.flow.pairwise_flows`.
+    fold_region : (rows, cols) bool, optional
+        Count ``TrackResult.folds`` inside this region of the neutral frame
+        only (default: everywhere); outside the face a warp is extrapolated.
 
     Returns
     -------
@@ -155,7 +158,7 @@ def track_lk(frames, neutral_index: int = 0, initial_landmarks: np.ndarray | Non
         if not 0 <= landmarks_index < n:
             raise ParameterError(f"landmarks_index {landmarks_index} outside 0..{n - 1}")
         landmarks = follow_points(pairs, neutral_index, start, landmarks_index)
-    return _finish(frames, neutral_index, warps, landmarks, "lk")
+    return _finish(frames, neutral_index, warps, landmarks, "lk", fold_region=fold_region)
 
 
 def _track_sequence(frames, start_index: int, points: np.ndarray, *,
@@ -204,7 +207,8 @@ def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray |
                  *, landmarks_index: int = 0, n_points: int = 150, mask: np.ndarray | None = None,
                  min_distance_px: float | None = None, window: int = 15, levels: int = 3,
                  min_eigenvalue: float = 1e-4, grid_step: int | None = None,
-                 smoothing: float = 0.0, fb_max_px: float | None = 1.0) -> TrackResult:
+                 smoothing: float = 0.0, fb_max_px: float | None = 1.0,
+                 fold_region: np.ndarray | None = None) -> TrackResult:
     """Sparse LK tracking regularised by a thin-plate spline.
 
     Up to ``n_points`` well-textured points (Shi-Tomasi corners, at least
@@ -227,6 +231,8 @@ def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray |
         See :func:`~.flow.track_points`.
     grid_step, smoothing
         See :func:`~.tps.dense_tps_warp`.
+    fold_region : (rows, cols) bool, optional
+        As :func:`track_lk`.
 
     Returns
     -------
@@ -258,7 +264,7 @@ def track_lk_tps(frames, neutral_index: int = 0, initial_landmarks: np.ndarray |
             continue
         warps[i] = dense_tps_warp(points[keep], positions[i][keep], shape,
                                   grid_step=grid_step, smoothing=smoothing)
-    return _finish(frames, neutral_index, warps, landmarks, "lk_tps")
+    return _finish(frames, neutral_index, warps, landmarks, "lk_tps", fold_region=fold_region)
 
 
 # --- AAM trackers -----------------------------------------------------------
@@ -371,7 +377,8 @@ def _tps_warps(landmarks: np.ndarray, neutral_index: int, shape, grid_step,
 
 
 def track_aam_tps(frames, neutral_index: int = 0, annotated: dict | None = None, *,
-                  grid_step: int | None = None, smoothing: float = 0.0, **aam_params) -> TrackResult:
+                  grid_step: int | None = None, smoothing: float = 0.0,
+                  fold_region: np.ndarray | None = None, **aam_params) -> TrackResult:
     """The paper's AAM + TPS method.
 
     Parameters
@@ -382,6 +389,8 @@ def track_aam_tps(frames, neutral_index: int = 0, annotated: dict | None = None,
         At least 2 annotated frames (the paper uses 3).
     grid_step, smoothing
         See :func:`~.tps.dense_tps_warp`.
+    fold_region : (rows, cols) bool, optional
+        As :func:`track_lk`.
     **aam_params
         See :func:`track_aam_landmarks`.
 
@@ -401,7 +410,7 @@ def track_aam_tps(frames, neutral_index: int = 0, annotated: dict | None = None,
                                                                         **aam_params)
     warps = _tps_warps(landmarks, neutral_index, shape, grid_step, smoothing)
     return _finish(frames, neutral_index, warps, landmarks, "aam_tps", converged, reinit,
-                   fit_residual)
+                   fit_residual, fold_region)
 
 
 def _match_photometry(image: np.ndarray, reference: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -456,7 +465,7 @@ def residual_flow(neutral: np.ndarray, registered: np.ndarray, valid: np.ndarray
 def track_aam_flow(frames, neutral_index: int = 0, annotated: dict | None = None, *,
                    grid_step: int | None = None, smoothing: float = 0.0, flow_smooth_px: float = 6.0,
                    max_flow_px: float = 3.0, mask: np.ndarray | None = None,
-                   **aam_params) -> TrackResult:
+                   fold_region: np.ndarray | None = None, **aam_params) -> TrackResult:
     """AAM + TPS, refined by a residual flow straight to the neutral frame.
 
     After the aam_tps warp, each frame is resampled into the neutral frame
@@ -503,7 +512,7 @@ def track_aam_flow(frames, neutral_index: int = 0, annotated: dict | None = None
                 break
             flow *= 0.5
     return _finish(frames, neutral_index, warps, landmarks, "aam_flow", converged, reinit,
-                   fit_residual)
+                   fit_residual, fold_region)
 
 
 # --- neutral frame and template ---------------------------------------------

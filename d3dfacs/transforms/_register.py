@@ -16,13 +16,12 @@ arrays, so they can be compared on equal terms:
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 
 from ..image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
-from ..registration.warp import count_folds, resample_masked
+from ..registration.warp import resample_masked
 from .base import RAW_STEP, OutputSpec, Param, one_frame_chunks, whole_array_chunks
 
 RASTERISE_STEP = "rasterise"
@@ -116,14 +115,11 @@ def write_resampled(outputs, warps, textures, image3d, masks) -> None:
 
 def write_registration(inputs, outputs, result, textures, image3d, masks) -> dict:
     """Write a :class:`~d3dfacs.registration.track.TrackResult` and the
-    frames resampled by it; returns the summary figures."""
+    frames resampled by it; returns the summary figures. The methods track
+    with ``fold_region`` = the neutral frame's face, so ``folds`` counts
+    only there: outside it a warp is extrapolated and no pixel of it is used."""
     n = len(textures)
     write_resampled(outputs, result.warps, textures, image3d, masks)
-    # Folds count inside the neutral frame's face only: outside it a warp is
-    # extrapolated and no pixel of it is ever used.
-    face = masks[result.neutral_index]
-    folds = np.array([count_folds(w, mask=face) for w in result.warps], np.int32)
-    result = dataclasses.replace(result, folds=folds)
     landmarks = (result.landmarks if result.landmarks is not None
                  else np.full((n, 47, 2), np.nan, np.float32))
     errors = landmark_error_px(inputs, result.landmarks)

@@ -15,6 +15,7 @@ class AamFlow(Transform):
         textures, image3d, masks = load_sequence(inputs)
         neutral = choose_neutral(textures, masks, params)
         result = track_aam_flow(list(textures), neutral, mask=masks[neutral],
+                                fold_region=masks[neutral],
                                 flow_smooth_px=params["flow_smooth_px"],
                                 max_flow_px=params["max_flow_px"],
                                 **aam_arguments(inputs, params))

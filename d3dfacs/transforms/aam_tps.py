@@ -30,7 +30,8 @@ class AamTps(Transform):
     def compute(self, inputs, outputs, params):
         textures, image3d, masks = load_sequence(inputs)
         neutral = choose_neutral(textures, masks, params)
-        result = track_aam_tps(list(textures), neutral, **aam_arguments(inputs, params))
+        result = track_aam_tps(list(textures), neutral, fold_region=masks[neutral],
+                               **aam_arguments(inputs, params))
         return write_registration(inputs, outputs, result, textures, image3d, masks)
 
 

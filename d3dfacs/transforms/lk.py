@@ -28,7 +28,8 @@ class LucasKanade(Transform):
         result = track_lk(list(textures), neutral, landmarks, landmarks_index=start,
                           step=step, window=params["window"], levels=params["levels"],
                           smooth_px=params["smooth_px"],
-                          temporal_radius=params["temporal_radius"])
+                          temporal_radius=params["temporal_radius"],
+                          fold_region=masks[neutral])
         return write_registration(inputs, outputs, result, textures, image3d, masks)
 
 

@@ -16,6 +16,7 @@ class LucasKanadeTps(Transform):
         start, landmarks = first_annotation(inputs)
         result = track_lk_tps(list(textures), neutral, landmarks, landmarks_index=start,
                               n_points=params["n_points"], mask=masks[neutral],
+                              fold_region=masks[neutral],
                               window=params["window"], levels=params["levels"],
                               smoothing=params["smoothing"])
         return write_registration(inputs, outputs, result, textures, image3d, masks)
