@@ -926,15 +926,11 @@ def _commit(store: Store, batch: _Batch, subject_info: pd.DataFrame, view: pd.Da
         return None
     touched = sorted(set(batch.touched))
     by_id = ("sequence_id", touched)
-    updates = {
-        "sequences": pd.DataFrame(batch.sequences) if batch.sequences else catalogue.empty_table("sequences"),
-        "frames": pd.DataFrame(batch.frames) if batch.frames else catalogue.empty_table("frames"),
-        "au_codes": pd.DataFrame(batch.au_codes) if batch.au_codes else catalogue.empty_table("au_codes"),
-        "annotations": pd.DataFrame(batch.annotations) if batch.annotations else catalogue.empty_table("annotations"),
-        "ingest_errors": catalogue.conform("ingest_errors", batch.errors) if batch.errors
-        else catalogue.empty_table("ingest_errors"),
-        "subjects": _subjects_table(subject_info, view),
-    }
+    # conform gives an empty list the table's exact (empty) schema
+    updates = {name: catalogue.conform(name, rows) for name, rows in (
+        ("sequences", batch.sequences), ("frames", batch.frames), ("au_codes", batch.au_codes),
+        ("annotations", batch.annotations), ("ingest_errors", batch.errors))}
+    updates["subjects"] = _subjects_table(subject_info, view)
     # typed, so that an empty batch filters on an empty string set, not a null one
     error_filter = pc.field("sequence_id").isin(
         pa.array(sorted(set(touched) | set(batch.unchanged)), type=pa.string()))
