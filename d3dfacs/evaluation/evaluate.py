@@ -15,6 +15,11 @@ import pandas as pd
 from ..errors import ParameterError
 from ..model import checkerboard
 from ..registration.warp import resample
+from ..transforms.base import AGGREGATE_ID
+from ..transforms.build_model import MODEL_PREFIX, model_step, open_model
+from ..transforms.procrustes import procrustes_step
+from ..transforms.register_global import default_template, global_step
+from ..transforms.sample_meshes import meshes_step
 from . import figures as figs
 from .dense import (canonical_image, pooled_table, sample_canonical, sequence_dense_errors)
 from .model_quality import model_quality, stored_model_errors, subsample_vertices
@@ -24,8 +29,6 @@ from .sources import (METHOD_LABELS, check_methods, frame_canonical_mesh, frame_
                       step_outputs)
 from .tracking import (code_set, paper_scale, paper_table2, sequence_means, table2,
                        tracking_errors)
-
-MODEL_PREFIX = "model_"
 
 
 @dataclass
@@ -73,7 +76,7 @@ def _open(store, writable: bool):
 def _models(store) -> dict[str, dict]:
     """Built models: name -> the ``build_model`` params of its aggregate row."""
     derived = store.table("derived")
-    rows = derived[(derived["sequence_id"] == "*") & derived["step"].str.startswith(MODEL_PREFIX)
+    rows = derived[(derived["sequence_id"] == AGGREGATE_ID) & derived["step"].str.startswith(MODEL_PREFIX)
                    & (derived["status"] == "done")]
     return {step[len(MODEL_PREFIX):]: json.loads(p or "{}")
             for step, p in zip(rows["step"], rows["params_json"])}
@@ -95,7 +98,6 @@ def compute_missing(store, sequences: pd.DataFrame, methods: Sequence[str], *,
     list of d3dfacs.transforms.RunReport
     """
     from ..transforms import run
-    from ..transforms.register_global import default_template
 
     reports = []
 
@@ -116,11 +118,11 @@ def compute_missing(store, sequences: pd.DataFrame, methods: Sequence[str], *,
     chain_rows = pd.concat([sequences, template]).drop_duplicates("sequence_id")
     run_missing("rasterise", "rasterise", {}, chain_rows)
     run_missing(model_method, model_method, {}, chain_rows)
-    run_missing(f"global_{model_method}", "register_global", {"method": model_method},
+    run_missing(global_step(model_method), "register_global", {"method": model_method},
                 chain_rows)
-    run_missing(f"meshes_{model_method}", "sample_meshes", {"method": model_method},
+    run_missing(meshes_step(model_method), "sample_meshes", {"method": model_method},
                 chain_rows)
-    if len(missing_outputs(store.refresh(), sequences, [f"procrustes_{model_method}"])):
+    if len(missing_outputs(store.refresh(), sequences, [procrustes_step(model_method)])):
         reports.append(run(store, "procrustes", where=sequences,
                            params={"method": model_method}, executor=executor, progress=progress))
     if model not in _models(store.refresh()):
@@ -178,12 +180,11 @@ def _safe_name(sequence_id: str) -> str:
 def _model_section(store, sequences: pd.DataFrame, name: str, params: Mapping, *,
                    max_components: int, n_samples: int, max_vertices: int, seed: int):
     """Model quality curves for the stored model ``name`` (see model_quality)."""
-    from ..transforms.build_model import open_model
 
     method = params.get("method", "aam_tps")
     model = open_model(store, name)
     trained = set(model.trained_on["sequence_id"])
-    aligned = step_outputs(store, f"procrustes_{method}")
+    aligned = step_outputs(store, procrustes_step(method))
     chosen = sequences[sequences["sequence_id"].isin(trained & set(aligned))]
     if len(chosen) < 2:
         return None, {"note": f"Model `{name}`: fewer than 2 selected sequences have "
@@ -273,8 +274,8 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
         timings["compute"] = time.perf_counter() - started
     missing = missing_outputs(store, with_truth, methods)
     if model is not None and model not in models:
-        missing = pd.concat([missing, pd.DataFrame([{"sequence_id": "*",
-                                                     "step": f"{MODEL_PREFIX}{model}"}])],
+        missing = pd.concat([missing, pd.DataFrame([{"sequence_id": AGGREGATE_ID,
+                                                     "step": model_step(model)}])],
                             ignore_index=True)
     outputs = {m: step_outputs(store, m) for m in methods}
 
