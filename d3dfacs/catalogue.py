@@ -363,3 +363,14 @@ def sequence_record(subject: str, folder: str, combo: FacsCombo, *, frame_number
         "source": source, "array_prefix": array_prefix, "content_hash": content_hash,
         "format": format, "ingested_at": ingested_at or datetime.now(timezone.utc),
     }
+
+
+def peak_position(sequence: Mapping, frames: np.ndarray) -> int:
+    """Position of a sequence's FACS-coded peak frame among its stored
+    ``frames`` (frame numbers); the middle frame when the peak is unknown."""
+    peak = sequence.get("peak_frame")
+    if peak is not None and not pd.isna(peak):
+        hits = np.flatnonzero(np.asarray(frames) == int(peak))
+        if len(hits):
+            return int(hits[0])
+    return len(frames) // 2

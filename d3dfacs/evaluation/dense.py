@@ -25,10 +25,11 @@ from typing import Iterable, Mapping
 import numpy as np
 import pandas as pd
 
+from ..catalogue import peak_position
 from ..errors import ParameterError
 from ..image3d import mesh_to_image3d
 from ..registration.warp import check_warp, resample_masked
-from .sources import frame_canonical_mesh, frame_numbers, peak_position
+from .sources import frame_canonical_mesh, frame_numbers
 
 #: Errors above this (mm) count as a gross failure in the headline table.
 THRESHOLD_MM = 1.0

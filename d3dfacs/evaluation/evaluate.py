@@ -12,6 +12,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from ..catalogue import peak_position
 from ..errors import ParameterError
 from ..model import checkerboard
 from ..registration.warp import resample
@@ -25,7 +26,7 @@ from .dense import (canonical_image, pooled_table, sample_canonical, sequence_de
 from .model_quality import model_quality, stored_model_errors, subsample_vertices
 from .report import headline, render_report, write_table
 from .sources import (METHOD_LABELS, check_methods, frame_canonical_mesh, frame_numbers,
-                      has_groundtruth, missing_outputs, peak_position, select_sequences,
+                      has_groundtruth, missing_outputs, select_sequences,
                       step_outputs)
 from .tracking import (code_set, paper_scale, paper_table2, sequence_means, table2,
                        tracking_errors)

@@ -88,15 +88,6 @@ def frame_numbers(store, sequence: Mapping) -> np.ndarray:
     return np.asarray(store.open_array(f"{sequence['array_prefix']}/frames")[...], np.int64)
 
 
-def peak_position(sequence: Mapping, frames: np.ndarray) -> int:
-    """Position of the FACS-coded peak frame (the middle frame when unknown)."""
-    peak = sequence.get("peak_frame")
-    if peak is not None and not pd.isna(peak):
-        hits = np.flatnonzero(frames == int(peak))
-        if len(hits):
-            return int(hits[0])
-    return len(frames) // 2
-
 
 def has_groundtruth(store, sequence: Mapping) -> bool:
     """Whether the sequence was ingested with ground truth (synthetic corpora)."""

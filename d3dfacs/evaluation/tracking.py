@@ -16,9 +16,10 @@ from typing import Mapping
 import numpy as np
 import pandas as pd
 
+from ..catalogue import peak_position
 from ..errors import FacsParseError, ParameterError, SchemaError
 from ..facs import as_combo
-from .sources import PAPER_ROWS, frame_numbers, peak_position
+from .sources import PAPER_ROWS, frame_numbers
 
 TRACKING_COLUMNS = ["sequence_id", "subject", "folder", "method", "frame", "frame_index",
                     "is_neutral", "is_peak", "error_px", "error_px_1024"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..catalogue import peak_position
 from ..errors import ParameterError
 from ..model import build_model, learn_au_displacements, load_model, save_model
 from ..pca import concatenated_blocks
@@ -27,20 +28,12 @@ def model_step(name: str) -> str:
     return f"{MODEL_PREFIX}{name}"
 
 
-def _peak_position(source) -> int:
-    peak = source.sequence.get("peak_frame")
-    frames = list(source.frames)
-    if peak is None or int(peak) not in frames:
-        return len(frames) // 2
-    return frames.index(int(peak))
-
-
 def _au_basis(model, inputs, b_shape_per_sequence):
     peaks, neutrals, au_sets = [], [], []
     for source, b in zip(inputs, b_shape_per_sequence):
         neutral = int(source.array(procrustes_step(source.spec.params["method"]),
                                    "neutral_index")[0])
-        peaks.append(b[_peak_position(source)])
+        peaks.append(b[peak_position(source.sequence, source.frames)])
         neutrals.append(b[neutral])
         au_sets.append([int(a) for a in source.sequence["aus"]])
     return learn_au_displacements(model, np.stack(peaks), np.stack(neutrals), au_sets)
