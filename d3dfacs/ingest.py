@@ -40,7 +40,7 @@ import pyarrow.compute as pc
 
 from . import catalogue
 from .errors import D3dfacsError, FacsParseError, InputError, ParameterError
-from .facs import FacsCombo, as_combo, parse_facs
+from .facs import parse_facs
 from .store import Store
 
 #: Bump when the arrays written for the same sources change meaning.
@@ -325,37 +325,17 @@ def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
                                "coding_sheet", path="facs_coding.csv")], {}
     from .io.coding_sheet import read_coding_sheet
     table, problems = read_coding_sheet(path)
-    coded = {}
-    for record in table.itertuples(index=False):
-        combo = record.combo if isinstance(record.combo, FacsCombo) else as_combo(
-            record.combo if isinstance(record.combo, str) and record.combo else record.codes)
-        peak = None if pd.isna(record.peak_frame) else int(record.peak_frame)
-        coded[(str(record.subject), str(record.sequence))] = (combo, peak)
+    coded = {(record.subject, record.sequence): (parse_facs(record.combo), int(record.peak_frame))
+             for record in table.itertuples(index=False)}
     errors, bad_rows = [], {}
-    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    header = next(csv.reader(lines[:1]), [])
     for problem in problems:
         row = _from_input_error(problem, "coding_sheet", str(raw), None)
         row["path"] = "facs_coding.csv"
-        key = _row_key(header, lines, problem.line)
-        if key is not None:
-            row["sequence_id"] = f"{key[0]}/{key[1]}"
-            bad_rows[key] = row
+        if problem.sequence_key is not None:
+            row["sequence_id"] = "/".join(problem.sequence_key)
+            bad_rows[problem.sequence_key] = row
         errors.append(row)
     return coded, errors, bad_rows
-
-
-def _row_key(header: list[str], lines: list[str], line: int | None) -> tuple[str, str] | None:
-    """(subject, sequence) named on a bad coding-sheet line, if readable."""
-    if line is None or not 1 < line <= len(lines) or "subject" not in header:
-        return None
-    sequence_column = next((c for c in ("sequence", "folder", "combo") if c in header), None)
-    if sequence_column is None:
-        return None
-    values = next(csv.reader([lines[line - 1]]), [])
-    record = dict(zip(header, values))
-    subject, folder = (record.get("subject") or "").strip(), (record.get(sequence_column) or "").strip()
-    return (subject, folder) if subject and folder else None
 
 
 def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: bool = False,

@@ -36,6 +36,24 @@ def test_bom_and_crlf(tmp_path):
     assert list(rows["codes"])[2] == "L12B" and list(rows["line"]) == [2, 3, 4]
 
 
+def test_bad_rows_name_their_sequence_even_with_a_bom_and_quoted_newlines(tmp_path):
+    # The key is what ingest quarantines: it must come from the parsed row,
+    # not from re-splitting the file's lines (a BOM or a quoted newline
+    # would shift or hide it).
+    path = tmp_path / "bom.csv"
+    path.write_bytes(b"\xef\xbb\xbf" + (
+        'subject,sequence,peak_frame,codes,notes\r\n'
+        'Eva,12,40,12B,"two\r\nlines"\r\n'      # lines 2-3, good
+        'Eva,1+2,30,1Z+2C,x\r\n'                 # line 4, bad FACS token
+        ',4,20,4B,x\r\n'                        # line 5, no subject
+        'Joe,9,20,9B,x,extra\r\n'               # line 6, too many fields
+    ).encode())
+    rows, errors = read_coding_sheet(path)
+    assert list(rows["sequence"]) == ["12"]
+    assert [e.line for e in errors] == [4, 5, 6]
+    assert [e.sequence_key for e in errors] == [("Eva", "1+2"), None, ("Joe", "9")]
+
+
 def test_bad_rows_are_reported_with_their_lines(tmp_path):
     path = tmp_path / "typos.csv"
     path.write_text(

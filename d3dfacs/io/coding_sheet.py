@@ -64,6 +64,13 @@ def _row_error(row: dict, lineno: int, label: str, seen: dict) -> tuple[dict | N
     return good, None
 
 
+def _sequence_key(row: dict) -> tuple[str, str] | None:
+    """(subject, sequence) a row names, even when the row is bad; else None."""
+    subject = str(row.get("subject") or "").strip()
+    sequence = str(row.get("sequence") or "").strip()
+    return (subject, sequence) if subject and sequence else None
+
+
 def read_coding_sheet(path: str | os.PathLike) -> tuple[pd.DataFrame, list[InputError]]:
     """Read a FACS coding sheet, separating good rows from bad ones.
 
@@ -81,7 +88,9 @@ def read_coding_sheet(path: str | os.PathLike) -> tuple[pd.DataFrame, list[Input
     errors : list of InputError
         One per bad row, naming the line: a missing field, a non-integer or
         negative peak frame, a bad FACS string (a ``FacsParseError``), or a
-        duplicate subject/sequence.
+        duplicate subject/sequence. Each has ``sequence_key``: the
+        ``(subject, sequence)`` the row names, or None when it names none
+        (or is not CSV at all).
 
     Raises
     ------
@@ -113,16 +122,20 @@ def read_coding_sheet(path: str | os.PathLike) -> tuple[pd.DataFrame, list[Input
         except StopIteration:
             break
         except csv.Error as exc:
-            errors.append(InputError(f"bad CSV: {exc}", source=label, line=reader.line_num))
+            error = InputError(f"bad CSV: {exc}", source=label, line=reader.line_num)
+            error.sequence_key = None
+            errors.append(error)
             continue
         # A row's last line: line_num counts lines consumed, quoted newlines included.
         lineno = reader.line_num
         if None in row:  # more fields than the header
-            errors.append(InputError(f"{len(header) + len(row[None])} fields, the header "
-                                     f"has {len(header)}", source=label, line=lineno))
-            continue
-        good, error = _row_error(row, lineno, label, seen)
+            error = InputError(f"{len(header) + len(row[None])} fields, the header "
+                               f"has {len(header)}", source=label, line=lineno)
+            good = None
+        else:
+            good, error = _row_error(row, lineno, label, seen)
         if error is not None:
+            error.sequence_key = _sequence_key(row)
             errors.append(error)
         else:
             rows.append(good)
