@@ -174,8 +174,6 @@ class LinearModel:
         if b.ndim not in (1, 2) or b.shape[-1] > self.n_components:
             raise ParameterError(f"b must be (m, k<= {self.n_components}), got {b.shape}")
         b = np.atleast_2d(b)
-        if b.shape[1] > self.n_components:
-            raise ParameterError(f"b must be (m, k<= {self.n_components}), got {b.shape}")
         x = self.mean + (b.astype(self.components.dtype, copy=False)
                          @ self.components[:b.shape[1]])
         return x[0] if single else x

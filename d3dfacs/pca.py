@@ -280,7 +280,7 @@ def _gram(blocks, dtype):
     return mean, components, lam / (n - 1), total_ss / (n - 1), n
 
 
-def _incremental(blocks, n_components, seed):
+def _incremental(blocks, n_components):
     from sklearn.decomposition import IncrementalPCA
 
     model = IncrementalPCA(n_components=n_components)
@@ -388,7 +388,7 @@ def streaming_pca(blocks, *, n_components: int | None = None,
     elif method == "randomized":
         mean, comps, eig, total, n = _randomized(blocks, wanted, dtype, seed, n_iter, oversample)
     else:
-        mean, comps, eig, total, n = _incremental(blocks, wanted, seed)
+        mean, comps, eig, total, n = _incremental(blocks, wanted)
     return _finish(mean, comps, eig, total, n, method,
                    None if n_components is None else int(n_components),
                    variance_kept, dtype)
