@@ -25,6 +25,21 @@ def default_template(sequences) -> str:
     return str(first["sequence_id"])
 
 
+def bind_template(store, params) -> dict:
+    """``params`` with ``template`` filled in (the default when empty)."""
+    return {**params, "template": params["template"] or default_template(store.table("sequences"))}
+
+
+def template_input(store, params, derived, step: str) -> dict:
+    """The ``extra_inputs`` entry of the template's done ``step`` output, or raise."""
+    template = bind_template(store, params)["template"]
+    key = (template, step)
+    if key not in derived.index or derived.loc[key, "status"] != "done":
+        raise ParameterError(f"template {template!r} has no {step!r} output")
+    row = derived.loc[key]
+    return {"template": (str(row["array_path"]), str(row["fingerprint"]))}
+
+
 def _neutral_landmarks(store, prefix: str) -> np.ndarray:
     index = int(store.open_array(f"{prefix}/neutral_index")[0])
     landmarks = store.open_array(f"{prefix}/landmarks")[index]
@@ -46,15 +61,10 @@ class RegisterGlobal(Transform):
         return (RAW_STEP, RASTERISE_STEP, params["method"])
 
     def bind_params(self, store, params):
-        return {**params, "template": params["template"] or default_template(store.table("sequences"))}
+        return bind_template(store, params)
 
     def extra_inputs(self, store, sequence, params, derived):
-        template = params["template"] or default_template(store.table("sequences"))
-        key = (template, params["method"])
-        if key not in derived.index or derived.loc[key, "status"] != "done":
-            raise ParameterError(f"template {template!r} has no {params['method']!r} output")
-        row = derived.loc[key]
-        return {"template": (str(row["array_path"]), str(row["fingerprint"]))}
+        return template_input(store, params, derived, params["method"])
 
     def compute(self, inputs, outputs, params):
         store = inputs._store

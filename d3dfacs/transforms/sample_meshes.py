@@ -18,7 +18,7 @@ from ..errors import ParameterError
 from ..raster import px_to_uv
 from .base import (OutputSpec, Param, Transform, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
-from .register_global import METHODS, default_template, global_step
+from .register_global import METHODS, bind_template, global_step, template_input
 
 
 def meshes_step(method: str) -> str:
@@ -77,15 +77,10 @@ class SampleMeshes(Transform):
         return (global_step(params["method"]),)
 
     def bind_params(self, store, params):
-        return {**params, "template": params["template"] or default_template(store.table("sequences"))}
+        return bind_template(store, params)
 
     def extra_inputs(self, store, sequence, params, derived):
-        template = params["template"] or default_template(store.table("sequences"))
-        key = (template, global_step(params["method"]))
-        if key not in derived.index or derived.loc[key, "status"] != "done":
-            raise ParameterError(f"template {template!r} has no {key[1]!r} output")
-        return {"template": (str(derived.loc[key, "array_path"]),
-                             str(derived.loc[key, "fingerprint"]))}
+        return template_input(store, params, derived, global_step(params["method"]))
 
     def compute(self, inputs, outputs, params):
         store = inputs._store
