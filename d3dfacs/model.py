@@ -725,12 +725,20 @@ def _open_group(group, mode: str):
         raise StoreError(f"{group}: no Zarr group to read a model from ({exc})") from exc
 
 
+#: Elements per chunk of a model array (4 MB of float32).
+_CHUNK_ELEMENTS = 1 << 20
+
+
 def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
-    # Component rows are read a few at a time (truncation, rendering modes);
-    # ~16 rows x d keeps chunks at a few MB for the full 90K-coordinate model.
+    # Component rows are read a few at a time (truncation, rendering modes):
+    # at least 16 rows x d per chunk, a few MB for the full 90K-coordinate
+    # model. Narrow tables (faces, uv_grid: d = 2 or 3) take as many rows as
+    # fill a chunk; 16 rows there made thousands of tiny chunks (seconds to write).
     if len(shape) == 2:
-        return (max(1, min(shape[0], 16)), max(1, min(shape[1], 1 << 18)))
-    return tuple(max(1, min(s, 1 << 20)) for s in shape)
+        cols = max(1, min(shape[1], 1 << 18))
+        rows = max(16, _CHUNK_ELEMENTS // cols)
+        return (max(1, min(shape[0], rows)), cols)
+    return tuple(max(1, min(s, _CHUNK_ELEMENTS)) for s in shape)
 
 
 def _write(group, path: str, data: np.ndarray, dims: list[str], units: str = "1") -> None:
