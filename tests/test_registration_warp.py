@@ -118,6 +118,17 @@ def test_fold_counting_zero_on_smooth_and_finds_planted_fold():
     assert count_folds(folded, region) == mask[:32].sum()
 
 
+@pytest.mark.parametrize("shape", [(2, 2), (3, 7), (50, 2), (97, 131)])
+def test_fold_mask_equals_the_determinant_sign_on_noisy_fields(shape):
+    """The one-pass kernel against the determinant computed with NumPy
+    (forward differences) on fields noisy enough to fold in many places."""
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    warp = identity_warp(shape) + rng.normal(0, 0.6, shape + (2,)).astype(np.float32)
+    expected = jacobian_determinant(warp) <= 0
+    assert expected.any() or shape == (2, 2)
+    np.testing.assert_array_equal(fold_mask(warp), expected)
+
+
 def test_bad_warp_shape_raises():
     with pytest.raises(ParameterError):
         resample(np.zeros((4, 4)), np.zeros((4, 4, 3)))
