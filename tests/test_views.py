@@ -253,3 +253,48 @@ def test_default_layout_stores_no_renderings_and_reads_views(views_store, tmp_pa
     sub = Store.open(sub_url)
     np.testing.assert_array_equal(open_output(sub, prefix, "image3d")[2],
                                   open_output(store, prefix, "image3d")[2])
+
+
+def test_global_frames_are_composed_on_read_within_the_bound(views_store):
+    """register_global's default layout stores one template warp per sequence;
+    each frame's global warp, composed on read, equals the composition the
+    cache stored from the exact warps within the two encodings' errors: the
+    template warp's moved through the Step-2 warp's slope, plus the Step-2
+    warp's own (and cv2's 1/64 px twice)."""
+    from d3dfacs.store import Store
+    from d3dfacs.transforms import run
+    from d3dfacs.transforms.views import ComposedRenderings, renderings
+    store = views_store
+    cached = {p.split("/")[2]: p for p in _prefixes(store, "global_aam_tps")}
+    writable = Store.open(store.url, mode="r+")
+    report = run(writable, "register_global", params={"method": "aam_tps"}, executor="serial",
+                 progress=False)
+    assert report.computed and not report.failed
+    store.refresh()
+    for prefix in _prefixes(store, "global_aam_tps"):
+        stored = {name for name, _ in store.zarr_root[prefix].arrays()}
+        assert WARP_FIELD not in stored and not stored & set(RENDERINGS)
+        views = renderings(store, prefix)
+        assert isinstance(views, ComposedRenderings)
+        old = cached[prefix.split("/")[2]]
+        step2 = views.frame_warps
+        for i in range(views.n_frames):
+            exact = store.open_array(f"{old}/warp")[i]
+            frame = step2.warp(i)
+            # The Step-2 warp's largest bilinear slope, px per px, over each 2x2 cell.
+            slope = max(np.abs(np.diff(frame[..., k], axis=a)).max()
+                        for k in range(2) for a in range(2))
+            limit = BOUND_PX * (1 + 2 * slope) + 2 * (2 / 64) * slope + 1e-4
+            inside = (np.abs(exact) < 1e6).all(-1)
+            for k, n in enumerate((views.cols, views.rows)):
+                inside &= (exact[..., k] > 1) & (exact[..., k] < n - 2)
+            error = np.abs(views.frame(i, "warp") - exact).max(-1)
+            assert error[inside].max() <= limit, (prefix, i, error[inside].max(), limit)
+            mask_old = store.open_array(f"{old}/mask")[i]
+            assert (mask_old != views.frame(i, "mask")).mean() < 0.01
+            grey = np.abs(views.frame(i, "texture").astype(int)
+                          - store.open_array(f"{old}/texture")[i].astype(int)).max(-1)
+            assert (grey[mask_old & views.frame(i, "mask")] <= 1).mean() > 0.95
+        # What the default layout stores per sequence: one template warp, not n frames.
+        field = store.open_array(f"{prefix}/template_warp_field")
+        assert field.shape[0] == 1 and views.n_frames > 1

@@ -10,6 +10,13 @@ forward-backward rejection, extrapolation beyond the landmarks' hull from
 the flow, fold-free on the template's face). The per-frame warps of a
 Step 2 method are composed with it, giving every frame of every sequence in
 one common UV frame.
+
+What is stored is the registration, not its renderings: the template warp
+(compact, ``template_warp_field``; its ``sources`` attribute names the
+Step 2 output, ``frame_warps``), the folds of each composed frame warp, and the neutral
+index. A frame's global warp, texture, 3D image and mask are computed on
+read (:class:`d3dfacs.transforms.views.ComposedRenderings`), or stored too
+with ``cache_views=true``.
 """
 from __future__ import annotations
 
@@ -135,19 +142,21 @@ class RegisterGlobal(Transform):
                 inputs.array(RASTERISE_STEP, "mask")[own], template_warp)
         folds = np.zeros(n, np.int32)
 
-        def chained():  # frame by frame: composed, counted, then encoded
-            for i in range(n):
-                warp = compose(frame_warps[i], template_warp)
-                folds[i] = count_folds(warp, mask=template_mask)
-                yield warp
+        def composed(i):  # one frame's global warp, its folds counted
+            warp = compose(frame_warps[i], template_warp)
+            folds[i] = count_folds(warp, mask=template_mask)
+            return warp
         if params["cache_views"]:
-            warps = np.stack(list(chained()))
+            warps = np.stack([composed(i) for i in range(n)])
             write_resampled(outputs, warps, *load_sequence(inputs), sources=view_sources(inputs),
                             cache=True)
             outputs.create("template_warp", template_warp.shape)[...] = template_warp
+            sources = {}
         else:
-            write_warp_field(outputs, chained(), view_sources(inputs), shape=(n,) + shape)
-        write_warp_field(outputs, template_warp[None], {}, name="template_warp_field")
+            for i in range(n):  # counted, not stored: views.ComposedRenderings recomputes it
+                composed(i)
+            sources = {**view_sources(inputs), "frame_warps": inputs.spec.input_prefixes[method]}
+        write_warp_field(outputs, template_warp[None], sources, name="template_warp_field")
         outputs.create("neutral_index", (1,))[...] = inputs.array(method, "neutral_index")[...]
         outputs.create("folds", folds.shape)[...] = folds
         return {"n_frames": int(n), "folds": int(folds.sum()),
@@ -155,7 +164,7 @@ class RegisterGlobal(Transform):
 
 
 TRANSFORM = RegisterGlobal(
-    name="register_global", version="4",
+    name="register_global", version="5",
     description="Warp every frame of every sequence into the template's UV frame.",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS,
@@ -171,11 +180,10 @@ TRANSFORM = RegisterGlobal(
     ),
     reads=(RAW_STEP, RASTERISE_STEP),
     writes=(
-        *field_outputs(),
         *field_outputs("template_warp_field"),
         OutputSpec("folds", "int32", ("frame",), "pixels", whole_array_chunks),
         OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     ),
-    optional_writes=rendering_outputs() + (
+    optional_writes=field_outputs() + rendering_outputs() + (
         OutputSpec("template_warp", "float32", ("v", "u", "xy"), "px", whole_array_chunks),),
     extra={"order": 6, "step_prefix": "global_"})

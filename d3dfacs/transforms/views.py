@@ -12,6 +12,11 @@ The arrays a reader asks for are computed per frame:
   wrote them before; the 3D image's int16 codes are resampled and rounded,
   as storing it rounded them, then decoded in float32: within 1e-5 mm).
 
+``register_global`` stores only its one template warp (``template_warp_field``,
+whose ``sources`` attribute names the Step-2 output it chains, ``frame_warps``): a frame's
+global warp is computed on read as ``compose(step2_warp[i], template_warp)``
+(:class:`ComposedRenderings`), the renderings from it as above.
+
 Where those arrays are stored (an output of the previous layout, or one run
 with ``cache_views=true``), :func:`open_output` returns the stored array.
 Every reader of a registration's arrays goes through :func:`open_output`
@@ -25,7 +30,7 @@ import threading
 import numpy as np
 
 from ..errors import StoreError
-from ..registration.warp import covered_weights, resample_normalised
+from ..registration.warp import compose, covered_weights, resample_normalised
 from ..registration.warp_codec import decode_warp
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
@@ -73,9 +78,10 @@ def open_output(store, prefix: str, name: str):
     try:
         return store.open_array(f"{prefix}/{name}")
     except StoreError as missing:
-        computed = f"{TEMPLATE_WARP}_field" if name == TEMPLATE_WARP else WARP_FIELD
-        if name not in RENDERINGS + (TEMPLATE_WARP,) or _stored(
-                store, f"{prefix}/{computed}") is None:
+        computed = ((f"{TEMPLATE_WARP}_field",) if name == TEMPLATE_WARP
+                    else (WARP_FIELD, f"{TEMPLATE_WARP}_field"))
+        if name not in RENDERINGS + (TEMPLATE_WARP,) or all(
+                _stored(store, f"{prefix}/{c}") is None for c in computed):
             raise missing from None  # what is wrong with the path, or that nothing is there
     if name == TEMPLATE_WARP:
         return template_warp(store, prefix)
@@ -110,9 +116,17 @@ def view_names(store, prefix: str) -> list[str]:
     """The renderings of ``prefix`` that are computed, not stored (empty
     for an output that stores them, or is no registration)."""
     prefix = prefix.rstrip("/")
-    if _stored(store, f"{prefix}/{WARP_FIELD}") is None:
+    if _stored(store, f"{prefix}/{WARP_FIELD}") is None and _composed_from(store, prefix) is None:
         return []
     return [n for n in RENDERINGS if _stored(store, f"{prefix}/{n}") is None]
+
+
+def _composed_from(store, prefix: str):
+    """The template warp field of a ``register_global`` output that stores no
+    per-frame warps (it names the Step-2 output it chains), else None."""
+    field = _stored(store, f"{prefix}/{TEMPLATE_WARP}_field")
+    sources = field.attrs.get("sources") if field is not None else None
+    return field if isinstance(sources, dict) and "frame_warps" in sources else None
 
 
 #: Outputs whose last rendered frame a store object keeps (a reader of one
@@ -126,10 +140,12 @@ def renderings(store, prefix: str) -> "Renderings":
     found = cache.pop(prefix, None)
     if found is None:
         field = _stored(store, f"{prefix}/{WARP_FIELD}")
-        if field is None:
+        composed = _composed_from(store, prefix) if field is None else None
+        if field is None and composed is None:
             raise StoreError(f"{store.url}: {prefix!r} stores neither the renderings nor a "
                              f"{WARP_FIELD!r} to compute them from")
-        found = Renderings(store, prefix, field)
+        found = Renderings(store, prefix, field) if composed is None else \
+            ComposedRenderings(store, prefix, composed)
     cache[prefix] = found  # most recently used last
     while len(cache) > _KEPT:
         cache.pop(next(iter(cache)))
@@ -154,11 +170,11 @@ class Renderings:
         paths its renderings are computed from); ``warp_residual`` beside it.
     """
 
-    def __init__(self, store, prefix: str, field):
+    def __init__(self, store, prefix: str, field, name: str = WARP_FIELD):
         self.store, self.prefix = store, prefix
         # The int16 codes, not the fixed-point float view: decode_warp scales them.
         self.field = getattr(field, "array", field)
-        residual = store.open_array(f"{prefix}/{residual_name()}")
+        residual = store.open_array(f"{prefix}/{residual_name(name)}")
         self.residual = getattr(residual, "array", residual)
         attrs = field.attrs
         try:
@@ -166,7 +182,7 @@ class Renderings:
             self.factor, self.step_px = int(attrs["factor"]), float(attrs["scale_factor"])
             self.sources = {k: str(attrs["sources"][k]) for k in _RESAMPLED}
         except (KeyError, TypeError, ValueError) as error:
-            raise StoreError(f"{store.url}: {prefix}/{WARP_FIELD}: attributes lack {error}; "
+            raise StoreError(f"{store.url}: {prefix}/{name}: attributes lack {error}; "
                              "it cannot be decoded") from None
         self.n_frames = int(field.shape[0])
         self._source_arrays = None
@@ -219,6 +235,40 @@ class Renderings:
         scale, offset = (np.float32(source.attrs.get(k, d))
                          for k, d in (("scale_factor", 1.0), ("add_offset", 0.0)))
         return codes.astype(np.float32) * scale + offset
+
+
+class ComposedRenderings(Renderings):
+    """``register_global``'s frames: each frame's Step-2 warp chained with
+    the one template warp, ``w_i = compose(step2_i, template)`` px (bilinear;
+    :func:`~d3dfacs.registration.warp.compose`), then rendered as
+    :class:`Renderings` does. Each of the two stored warps is within the
+    codec's bound; composing adds at most the Step-2 warp's local slope times
+    the template warp's error (both ~1/16 px), and cv2's 1/32-px position
+    quantisation."""
+
+    def __init__(self, store, prefix: str, template_field):
+        super().__init__(store, prefix, template_field, f"{TEMPLATE_WARP}_field")
+        step2 = str(template_field.attrs["sources"]["frame_warps"])
+        try:
+            self.frame_warps = renderings(store, step2)
+        except StoreError as error:
+            raise StoreError(f"{prefix}: its frames chain {step2!r}: {error}") from None
+        if (self.frame_warps.rows, self.frame_warps.cols) != (self.rows, self.cols):
+            raise StoreError(f"{prefix}: the template warp is {self.rows}x{self.cols}, the "
+                             f"frame warps of {step2!r} {self.frame_warps.rows}x"
+                             f"{self.frame_warps.cols}")
+        self.n_frames = self.frame_warps.n_frames
+        self._template = None
+
+    def template(self) -> np.ndarray:
+        """The decoded template warp, (rows, cols, 2) float32 px (decoded once)."""
+        if self._template is None:
+            self._template = decode_warp(self.field[0], self.residual[0], (self.rows, self.cols),
+                                         self.factor, self.step_px)
+        return self._template
+
+    def warp(self, index: int) -> np.ndarray:
+        return compose(self.frame_warps.warp(index), self.template())
 
 
 _DTYPES = {"warp": np.float32, "texture": np.uint8, "image3d": np.float32, "mask": np.bool_}
