@@ -290,6 +290,8 @@ def test_global_frames_are_composed_on_read_within_the_bound(views_store):
                 inside &= (exact[..., k] > 1) & (exact[..., k] < n - 2)
             error = np.abs(views.frame(i, "warp") - exact).max(-1)
             assert error[inside].max() <= limit, (prefix, i, error[inside].max(), limit)
+            # The worst case adds both errors; typically each is far below its bound.
+            assert np.median(error[inside]) <= BOUND_PX
             mask_old = store.open_array(f"{old}/mask")[i]
             assert (mask_old != views.frame(i, "mask")).mean() < 0.01
             grey = np.abs(views.frame(i, "texture").astype(int)
