@@ -300,3 +300,38 @@ def test_global_frames_are_composed_on_read_within_the_bound(views_store):
         # What the default layout stores per sequence: one template warp, not n frames.
         field = store.open_array(f"{prefix}/template_warp_field")
         assert field.shape[0] == 1 and views.n_frames > 1
+
+
+@pytest.mark.parametrize("step", ["aam_tps", "global_aam_tps"])
+def test_sampling_at_points_equals_the_full_frame_there(views_store, step):
+    """sample_frame computes the renderings at a few pixels only: the values
+    the whole rendered frame has at those pixels, exactly."""
+    from d3dfacs.transforms.views import renderings, sample_frame
+    store = views_store
+    rng = np.random.default_rng(3)
+    for prefix in _prefixes(store, step):
+        views = renderings(store, prefix)
+        rows = rng.integers(0, views.rows, 500)
+        cols = rng.integers(0, views.cols, 500)
+        for i in (0, views.n_frames - 1):
+            sampled = sample_frame(store, prefix, i, rows, cols)
+            for name in ("mask", "texture", "image3d"):
+                np.testing.assert_array_equal(sampled[name], views.frame(i, name)[rows, cols])
+
+
+def test_nearest_covered_vertex_is_the_brute_force_nearest():
+    from d3dfacs.transforms.sample_meshes import nearest_covered_vertices
+    rng = np.random.default_rng(5)
+    step = 4
+    ys, xs = np.mgrid[0:120:step, 0:96:step]
+    keep = rng.random(ys.shape) < 0.8
+    grid_px = np.stack([xs[keep], ys[keep]], 1)
+    covered = rng.random(len(grid_px)) < 0.3
+    near = nearest_covered_vertices(grid_px, step, covered, (120, 96))
+    assert np.array_equal(near[covered], np.flatnonzero(covered))
+    distance = np.linalg.norm(grid_px[:, None, :] - grid_px[None, covered, :], axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(grid_px - grid_px[near], axis=1),
+                               distance.min(axis=1))
+    assert covered[near].all()
+    with pytest.raises(ParameterError):
+        nearest_covered_vertices(grid_px, step, np.zeros(len(grid_px), bool), (120, 96))

@@ -3,11 +3,15 @@
 The registered, global UV space is sampled on a regular grid. The grid's
 points are the template's pixels every ``step_px`` inside the template's
 neutral-frame coverage, eroded by ``margin_px``; this fixes one vertex set
-and one face set F for every frame of every sequence. The per-frame fill
-rule: where a frame's registered surface does not cover a vertex (a hole
-or the edge of the scan), the vertex takes the 3D position and colour of the
-nearest covered pixel of that frame (Euclidean distance in UV space), and
-``filled`` marks it.
+and one face set F for every frame of every sequence. Each frame is sampled
+at the grid's pixels only (:func:`~d3dfacs.transforms.views.sample_frame`:
+the values the full registered frame has there, without rendering it). The
+per-frame fill rule: where a frame's registered surface does not cover a
+vertex (a hole or the edge of the scan), the vertex takes the 3D position
+and colour of the nearest covered vertex of that frame (Euclidean distance
+in template UV pixels; ties to the first in row order), and ``filled`` marks
+it. (Version 2 took the nearest covered *pixel*, which needs the whole
+registered mask; the two differ by at most ``step_px / sqrt(2)`` in UV.)
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from .base import (OutputSpec, Param, Transform, frame_block_chunks, frame_block
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, global_step, meshes_step
 from .register_global import bind_template, template_input
-from .views import open_output
+from .views import open_output, sample_frame
 
 
 def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
@@ -60,11 +64,33 @@ def grid_step_for(template_mask: np.ndarray, margin_px: int, n_vertices: int) ->
     return max(1, int(np.ceil(np.sqrt(inside / max(n_vertices, 1)))))
 
 
-def nearest_fill_indices(mask: np.ndarray) -> np.ndarray:
-    """For every pixel, the (row, col) of the nearest pixel where ``mask`` is set."""
-    if not mask.any():
+def nearest_covered_vertices(grid_px: np.ndarray, step_px: int, covered: np.ndarray,
+                             shape: tuple[int, int]) -> np.ndarray:
+    """For every vertex, the index of the nearest covered vertex.
+
+    Parameters
+    ----------
+    grid_px : (n, 2) int
+        ``(x, y)`` pixel of each vertex, on a lattice of spacing ``step_px``.
+    covered : (n,) bool
+    shape : (rows, cols)
+        The UV image the lattice lies in.
+
+    Returns
+    -------
+    (n,) int64
+        Itself where covered; else the covered vertex nearest in UV pixels
+        (the Euclidean distance transform on the lattice).
+    """
+    if not covered.any():
         raise ParameterError("a frame has no registered surface at all")
-    return ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+    lattice = (-(-shape[0] // step_px), -(-shape[1] // step_px))
+    ly, lx = grid_px[:, 1] // step_px, grid_px[:, 0] // step_px
+    holder = np.full(lattice, -1, np.int64)
+    holder[ly[covered], lx[covered]] = np.flatnonzero(covered)
+    near_y, near_x = ndimage.distance_transform_edt(holder < 0, return_distances=False,
+                                                   return_indices=True)
+    return holder[near_y[ly, lx], near_x[ly, lx]]
 
 
 class SampleMeshes(Transform):
@@ -91,10 +117,9 @@ class SampleMeshes(Transform):
         if len(grid_px) < 3:
             raise ParameterError(f"step_px={params['step_px']} leaves {len(grid_px)} vertices")
         step = global_step(params["method"])
-        image3d = inputs.array(step, "image3d")
-        texture = inputs.array(step, "texture")
-        mask = inputs.array(step, "mask")
-        n, rows, cols = mask.shape
+        prefix = inputs.spec.input_prefixes[step]
+        n = inputs.array(step, "mask").shape[0]
+        rows, cols = template_mask.shape
         gx, gy = grid_px[:, 0], grid_px[:, 1]
         vertices = outputs.create("vertices_mm", (n, len(grid_px), 3))
         colours = outputs.create("colours", (n, len(grid_px), 3))
@@ -104,12 +129,11 @@ class SampleMeshes(Transform):
             block_vertices = np.empty((len(frames), len(grid_px), 3), vertices.dtype)
             block_colours = np.empty((len(frames), len(grid_px), 3), colours.dtype)
             for j, i in enumerate(frames):
-                frame_mask = mask[i]
-                near_y, near_x = nearest_fill_indices(frame_mask)
-                sy, sx = near_y[gy, gx], near_x[gy, gx]
-                filled[i] = ~frame_mask[gy, gx]
-                block_vertices[j] = image3d[i][sy, sx]
-                block_colours[j] = texture[i][sy, sx]
+                sampled = sample_frame(store, prefix, i, gy, gx)
+                near = nearest_covered_vertices(grid_px, step_px, sampled["mask"], (rows, cols))
+                filled[i] = ~sampled["mask"]
+                block_vertices[j] = sampled["image3d"][near]
+                block_colours[j] = sampled["texture"][near]
             vertices[block] = block_vertices
             colours[block] = block_colours
         outputs.create("filled", filled.shape)[...] = filled
@@ -124,7 +148,7 @@ class SampleMeshes(Transform):
 
 
 TRANSFORM = SampleMeshes(
-    name="sample_meshes", version="2",
+    name="sample_meshes", version="3",
     description="Sample the globally registered UV space into meshes of one topology (mm).",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS, help="whose registration to sample"),

@@ -97,6 +97,24 @@ def template_warp(store, prefix: str) -> np.ndarray:
                        tuple(attrs["shape"]), int(attrs["factor"]), float(attrs["scale_factor"]))
 
 
+def sample_frame(store, prefix: str, index: int, rows: np.ndarray, cols: np.ndarray,
+                 names=("texture", "image3d")) -> dict:
+    """Frame ``index`` of an output's renderings at pixels ``(rows, cols)``:
+    ``frame[rows, cols]`` of the stored arrays, or of the views computed at
+    those points only (:meth:`Renderings.sample`, the same values).
+
+    Returns
+    -------
+    dict
+        ``mask`` (n,) bool and each of ``names``, (n, channels).
+    """
+    prefix = prefix.rstrip("/")
+    if not view_names(store, prefix):
+        return {name: np.asarray(open_output(store, prefix, name)[index])[rows, cols]
+                for name in ("mask",) + tuple(names)}
+    return renderings(store, prefix).sample(index, rows, cols, names)
+
+
 def open_path(store, path: str):
     """:func:`open_output` of an array path ``<prefix>/<name>``."""
     prefix, _, name = str(path).rstrip("/").rpartition("/")
@@ -217,6 +235,32 @@ class Renderings:
                 done[name] = self._render(index, name, done)
             return done[name]
 
+    def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Frame ``index``'s warp at pixels ``(rows, cols)``, (n, 2) float32 px."""
+        return self.warp(index)[rows, cols]
+
+    def sample(self, index: int, rows: np.ndarray, cols: np.ndarray,
+               names=("texture", "image3d")) -> dict:
+        """The renderings of frame ``index`` at pixels ``(rows, cols)`` only.
+
+        The same computation as the full-resolution frame's (each output
+        pixel of a resampling depends only on its own warp position), so
+        equal to ``frame(index, name)[rows, cols]``, at the cost of the
+        points rather than the image.
+
+        Returns
+        -------
+        dict
+            ``mask`` (n,) bool and each of ``names``, (n, channels).
+        """
+        points = self.warp_at(index, rows, cols).reshape(-1, 1, 2)
+        weights = covered_weights(self._sources()["mask"][index], points)
+        done = {"_warp": points, "_weights": weights}
+        out = {"mask": weights[2][:, 0]}
+        for name in names:
+            out[name] = self._render(index, name, done)[:, 0]
+        return out
+
     def _weights(self, index: int) -> dict:
         warp = self.warp(index)
         weights = covered_weights(self._sources()["mask"][index], warp)
@@ -269,6 +313,10 @@ class ComposedRenderings(Renderings):
 
     def warp(self, index: int) -> np.ndarray:
         return compose(self.frame_warps.warp(index), self.template())
+
+    def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        # compose() at those pixels only: the Step-2 warp where the template sends them.
+        return compose(self.frame_warps.warp(index), self.template()[rows, cols][:, None])[:, 0]
 
 
 _DTYPES = {"warp": np.float32, "texture": np.uint8, "image3d": np.float32, "mask": np.bool_}
