@@ -115,8 +115,15 @@ def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linea
     return out.astype(dtype, copy=False)
 
 
-def _repeat(plane: np.ndarray, channels: int) -> np.ndarray:
-    return plane if channels == 1 else cv2.merge([plane] * channels)
+def _cast_like(values: np.ndarray, dtype) -> np.ndarray:
+    """Float ``values`` as ``dtype``: integers rounded (half to even) and clipped."""
+    dtype = np.dtype(dtype)
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        values = np.clip(np.rint(values), info.min, info.max)
+    elif dtype == np.bool_:
+        values = values >= 0.5
+    return values.astype(dtype, copy=False)
 
 
 def resample_masked(image, mask: np.ndarray, warp: np.ndarray, *,
@@ -158,57 +165,95 @@ def resample_masked(image, mask: np.ndarray, warp: np.ndarray, *,
             raise ParameterError(f"image {one.shape} and mask {mask.shape} do not match")
     if not 0.0 < min_weight <= 1.0:
         raise ParameterError(f"min_weight must be in (0, 1], got {min_weight}")
-    weights = covered_weights(mask, warp, min_weight=min_weight)
-    values = tuple(resample_normalised(one, weights, warp) for one in images)
-    return (values if isinstance(image, tuple) else values[0]), weights[2]
+    resampler = MaskedResampler(mask, warp, min_weight=min_weight)
+    values = tuple(resampler(one) for one in images)
+    return (values if isinstance(image, tuple) else values[0]), resampler.covered
 
 
-def covered_weights(mask: np.ndarray, warp: np.ndarray, *, min_weight: float = 0.5):
-    """The weights :func:`resample_masked` divides by, for
-    :func:`resample_normalised` (computed once per mask and warp).
+class MaskedResampler:
+    """:func:`resample_masked` of any number of images under one mask and warp.
 
-    Returns
-    -------
-    coverage : (rows_a, cols_a) uint8
-        ``mask`` as 0/1.
-    inverse : (rows_b, cols_b) float32
-        1 / the covered bilinear weight where covered, else 0.
-    covered : (rows_b, cols_b) bool
-        Covered bilinear weight >= ``min_weight``.
-    repeated : dict
-        ``inverse`` per channel count, filled as images need it.
+    Output pixel ``p`` is the bilinear average of its *covered* neighbours,
+    ``sum_k w_k c_k v_k / sum_k w_k c_k`` (``w_k`` bilinear weights at
+    ``warp[p]``, ``c_k`` the 0/1 coverage), and 0 where the covered weight
+    ``W = sum_k w_k c_k`` is below ``min_weight``.
+
+    Where ``W = 1`` (every neighbour with weight is covered: all of a face
+    but its edges) this is the plain bilinear sample, taken by one
+    ``cv2.remap`` in the image's own dtype: for uint8 and int16 2-3x faster
+    than in float32, and rounded to the nearest level as the float average
+    would be (cv2's fixed-point weights: a result may differ by 1 level at
+    a half-level tie). Only the edge pixels (``min_weight <= W < 1``,
+    ~1% of a face) are averaged in float32 and divided by ``W``.
+
+    Parameters
+    ----------
+    mask : (rows_a, cols_a) bool
+        Where the images hold a value.
+    warp : (rows_b, cols_b, 2) float
+        Positions in ``a`` (``(x, y)`` px) of every output pixel; a
+        ``(n, 1, 2)`` warp samples ``n`` points.
+    min_weight : float
+        As :func:`resample_masked`.
     """
-    coverage = np.asarray(mask, bool).astype(np.uint8)
-    weight = resample(coverage.astype(np.float32), warp)
-    covered = weight >= min_weight
-    inverse = np.zeros_like(weight)
-    np.divide(1.0, weight, out=inverse, where=covered)
-    return coverage, inverse, covered, {}
 
+    def __init__(self, mask: np.ndarray, warp: np.ndarray, *, min_weight: float = 0.5):
+        warp = check_warp(warp)
+        self.x = np.ascontiguousarray(warp[..., 0])
+        self.y = np.ascontiguousarray(warp[..., 1])
+        # Fixed-point maps (1/32 px) converted once serve the integer images:
+        # their remap takes ~40% less time than from float maps; a float32
+        # plane, the weight, is remapped faster from the float maps.
+        self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
+        self.coverage = np.asarray(mask, bool).astype(np.uint8)
+        weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
+        self.covered = weight >= min_weight
+        self._covered_u8 = self.covered.view(np.uint8)
+        # Bilinear weights are multiples of 1/1024 (1/32-px positions), so a
+        # weight short of 1 by less than 1e-4 is float rounding of a full one.
+        edge = self.covered & (weight < 1.0 - 1e-4)
+        self._edge = np.flatnonzero(edge)
+        self._edge_inverse = (1.0 / weight.reshape(-1)[self._edge]).astype(np.float32)
 
-def resample_normalised(image: np.ndarray, weights, warp: np.ndarray) -> np.ndarray:
-    """One image of :func:`resample_masked`, given :func:`covered_weights`."""
-    coverage, inverse, _, repeated = weights
-    # cv2 arithmetic throughout: numpy broadcasting over a last axis of 3 and
-    # numpy rounding are several times slower at 1024x1280. Zeroing the
-    # uncovered pixels by a masked copy equals multiplying by the 0/1 coverage.
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    image = np.ascontiguousarray(image)
-    if image.dtype.type in _REMAP_DTYPES:
-        zeroed = cv2.bitwise_and(image, image, mask=coverage).astype(np.float32)
-    else:
-        zeroed = np.where(coverage.reshape(coverage.shape + (1,) * (image.ndim - 2)) > 0,
-                          image, 0).astype(np.float32)
-    summed = resample(zeroed.reshape(image.shape), warp)
-    if channels not in repeated:
-        repeated[channels] = _repeat(inverse, channels)
-    values = cv2.multiply(summed, repeated[channels]).reshape(summed.shape)
-    if image.dtype == np.uint8:  # cv2's saturating round-half-even, as np.rint + clip
-        return cv2.convertScaleAbs(values).reshape(values.shape)
-    if np.issubdtype(image.dtype, np.integer):
-        info = np.iinfo(image.dtype)
-        values = np.clip(np.rint(values, out=values), info.min, info.max, out=values)
-    return values.astype(image.dtype, copy=False)
+    def _remap(self, image: np.ndarray, maps=None) -> np.ndarray:
+        maps = maps or (self._maps if image.dtype.kind in "iu" else (self.x, self.y))
+        return cv2.remap(image, *maps, interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """``image (rows_a, cols_a[, channels])`` resampled: ``(rows_b, cols_b[,
+        channels])`` of its dtype, 0 where not covered."""
+        image = np.ascontiguousarray(image)
+        if image.shape[:2] != self.coverage.shape:
+            raise ParameterError(f"image {image.shape} and mask {self.coverage.shape} do not match")
+        if image.dtype.type not in _REMAP_DTYPES:  # bool, int32, ...: via float32
+            return _cast_like(self(image.astype(np.float32)), image.dtype)
+        if image.ndim == 3 and image.shape[2] > 4:  # cv2.remap takes at most 4 channels
+            return np.stack([self(image[..., k]) for k in range(image.shape[2])], axis=-1)
+        channels = 1 if image.ndim == 2 else image.shape[2]
+        # Zeroing the uncovered pixels by a masked copy = multiplying by the coverage.
+        zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
+        out = self._remap(zeroed).reshape(self.covered.shape + image.shape[2:])
+        if len(self._edge):
+            edges = self._edge_sums(zeroed.reshape(image.shape[:2] + (channels,)))
+            edges *= self._edge_inverse[:, None]
+            out.reshape(-1, channels)[self._edge] = _cast_like(edges, image.dtype)
+        return cv2.bitwise_and(out, out, mask=self._covered_u8).reshape(out.shape)
+
+    def _edge_sums(self, zeroed: np.ndarray) -> np.ndarray:
+        """``sum_k w_k c_k v_k`` at the edge pixels, (n_edge, channels) float32."""
+        x, y = self.x.reshape(-1)[self._edge], self.y.reshape(-1)[self._edge]
+        x0, y0 = np.floor(x), np.floor(y)
+        fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+        x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
+        rows, cols = zeroed.shape[:2]
+        total = np.zeros((len(x), zeroed.shape[2]), np.float32)
+        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                          (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            xs, ys = x0 + dx, y0 + dy
+            inside = (xs >= 0) & (xs < cols) & (ys >= 0) & (ys < rows)
+            total[inside] += w[inside, None] * zeroed[ys[inside], xs[inside]]
+        return total
 
 
 def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:

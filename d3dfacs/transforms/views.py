@@ -30,7 +30,7 @@ import threading
 import numpy as np
 
 from ..errors import StoreError
-from ..registration.warp import compose, covered_weights, resample_normalised
+from ..registration.warp import MaskedResampler, compose
 from ..registration.warp_codec import decode_warp
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
@@ -254,17 +254,16 @@ class Renderings:
             ``mask`` (n,) bool and each of ``names``, (n, channels).
         """
         points = self.warp_at(index, rows, cols).reshape(-1, 1, 2)
-        weights = covered_weights(self._sources()["mask"][index], points)
-        done = {"_warp": points, "_weights": weights}
-        out = {"mask": weights[2][:, 0]}
+        resampler = MaskedResampler(self._sources()["mask"][index], points)
+        done = {"_resampler": resampler}
+        out = {"mask": resampler.covered[:, 0]}
         for name in names:
             out[name] = self._render(index, name, done)[:, 0]
         return out
 
     def _weights(self, index: int) -> dict:
-        warp = self.warp(index)
-        weights = covered_weights(self._sources()["mask"][index], warp)
-        return {"_warp": warp, "_weights": weights, "mask": weights[2]}
+        resampler = MaskedResampler(self._sources()["mask"][index], self.warp(index))
+        return {"_resampler": resampler, "mask": resampler.covered}
 
     def _render(self, index: int, name: str, done: dict) -> np.ndarray:
         # Only covered pixels contribute: the 0 stored at holes and past the
@@ -272,10 +271,10 @@ class Renderings:
         source = self._sources()[name]
         stored = getattr(source, "array", None)
         if stored is None:
-            return resample_normalised(source[index], done["_weights"], done["_warp"])
+            return done["_resampler"](source[index])
         # A fixed-point 3D image: resample its int16 codes (the normalised
         # average is linear) and decode once, in float32.
-        codes = resample_normalised(stored[index], done["_weights"], done["_warp"])
+        codes = done["_resampler"](stored[index])
         scale, offset = (np.float32(source.attrs.get(k, d))
                          for k, d in (("scale_factor", 1.0), ("add_offset", 0.0)))
         return codes.astype(np.float32) * scale + offset
