@@ -305,7 +305,9 @@ def test_global_frames_are_composed_on_read_within_the_bound(views_store):
 @pytest.mark.parametrize("step", ["aam_tps", "global_aam_tps"])
 def test_sampling_at_points_equals_the_full_frame_there(views_store, step):
     """sample_frame computes the renderings at a few pixels only: the values
-    the whole rendered frame has at those pixels, exactly."""
+    the whole rendered frame has at those pixels, but for cv2's 1/32-px
+    position rounding in the whole frame (<= 1/64 px per axis: 1 grey level
+    but at the sharpest edges, 0.01 mm but on the steepest slopes)."""
     from d3dfacs.transforms.views import renderings, sample_frame
     store = views_store
     rng = np.random.default_rng(3)
@@ -315,8 +317,16 @@ def test_sampling_at_points_equals_the_full_frame_there(views_store, step):
         cols = rng.integers(0, views.cols, 500)
         for i in (0, views.n_frames - 1):
             sampled = sample_frame(store, prefix, i, rows, cols)
-            for name in ("mask", "texture", "image3d"):
-                np.testing.assert_array_equal(sampled[name], views.frame(i, name)[rows, cols])
+            full = {name: views.frame(i, name)[rows, cols] for name in RENDERINGS[1:]}
+            assert (sampled["mask"] == full["mask"]).mean() > 0.99
+            both = sampled["mask"] & full["mask"]
+            points = views.warp_at(i, rows, cols)[:, None]
+            sources = views._sources()
+            for name, level in (("texture", 1.0), ("image3d", 0.01)):
+                slope, _ = _slope(sources[name][i], sources["mask"][i])
+                limit = level + (2 / 64) * _at(slope, points)[0][:, 0] + 1e-4
+                diff = np.abs(sampled[name].astype(np.float64) - full[name]).max(-1)
+                assert np.all(diff[both] <= limit[both]), (name, (diff - limit)[both].max())
 
 
 def test_nearest_covered_vertex_is_the_brute_force_nearest():

@@ -204,14 +204,21 @@ class MaskedResampler:
         # Fixed-point maps (1/32 px) converted once serve the integer images:
         # their remap takes ~40% less time than from float maps; a float32
         # plane, the weight, is remapped faster from the float maps.
-        self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
         self.coverage = np.asarray(mask, bool).astype(np.uint8)
-        weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
+        # A few points (Step 4's grid): every one averaged by gathering its four
+        # neighbours, nothing done at the source's size.
+        self._points = warp.shape[0] * warp.shape[1] * 8 <= self.coverage.size
+        if self._points:
+            weight = self._gather(np.ones(self.coverage.shape + (1,), np.float32),
+                                  np.arange(self.x.size))[:, 0].reshape(self.x.shape)
+        else:
+            self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
+            weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
         self.covered = weight >= min_weight
         self._covered_u8 = self.covered.view(np.uint8)
         # Bilinear weights are multiples of 1/1024 (1/32-px positions), so a
         # weight short of 1 by less than 1e-4 is float rounding of a full one.
-        edge = self.covered & (weight < 1.0 - 1e-4)
+        edge = self.covered if self._points else self.covered & (weight < 1.0 - 1e-4)
         self._edge = np.flatnonzero(edge)
         self._edge_inverse = (1.0 / weight.reshape(-1)[self._edge]).astype(np.float32)
 
@@ -231,28 +238,37 @@ class MaskedResampler:
         if image.ndim == 3 and image.shape[2] > 4:  # cv2.remap takes at most 4 channels
             return np.stack([self(image[..., k]) for k in range(image.shape[2])], axis=-1)
         channels = 1 if image.ndim == 2 else image.shape[2]
-        # Zeroing the uncovered pixels by a masked copy = multiplying by the coverage.
-        zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
-        out = self._remap(zeroed).reshape(self.covered.shape + image.shape[2:])
+        shape = self.covered.shape + image.shape[2:]
+        if self._points:
+            out = np.zeros(shape, image.dtype)
+        else:
+            # Zeroing the uncovered pixels by a masked copy = multiplying by the coverage.
+            zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
+            out = self._remap(zeroed).reshape(shape)
         if len(self._edge):
-            edges = self._edge_sums(zeroed.reshape(image.shape[:2] + (channels,)))
+            edges = self._gather(image.reshape(image.shape[:2] + (channels,)), self._edge)
             edges *= self._edge_inverse[:, None]
             out.reshape(-1, channels)[self._edge] = _cast_like(edges, image.dtype)
+        if self._points:
+            return out
         return cv2.bitwise_and(out, out, mask=self._covered_u8).reshape(out.shape)
 
-    def _edge_sums(self, zeroed: np.ndarray) -> np.ndarray:
-        """``sum_k w_k c_k v_k`` at the edge pixels, (n_edge, channels) float32."""
-        x, y = self.x.reshape(-1)[self._edge], self.y.reshape(-1)[self._edge]
+    def _gather(self, image: np.ndarray, where: np.ndarray) -> np.ndarray:
+        """``sum_k w_k c_k v_k`` at output pixels ``where`` (flat indices),
+        ``(len(where), channels)`` float32, from the four neighbours."""
+        x, y = self.x.reshape(-1)[where], self.y.reshape(-1)[where]
         x0, y0 = np.floor(x), np.floor(y)
         fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
         x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
-        rows, cols = zeroed.shape[:2]
-        total = np.zeros((len(x), zeroed.shape[2]), np.float32)
+        rows, cols = image.shape[:2]
+        total = np.zeros((len(x), image.shape[2]), np.float32)
         for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
                           (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
             xs, ys = x0 + dx, y0 + dy
             inside = (xs >= 0) & (xs < cols) & (ys >= 0) & (ys < rows)
-            total[inside] += w[inside, None] * zeroed[ys[inside], xs[inside]]
+            xs, ys = xs[inside], ys[inside]
+            weight = w[inside] * self.coverage[ys, xs]
+            total[inside] += weight[:, None] * image[ys, xs]
         return total
 
 
