@@ -296,8 +296,15 @@ def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT
 #: ``scale_factor``/``add_offset`` (value = stored * scale_factor +
 #: add_offset, in mm), which xarray's CF decoding and
 #: :class:`FixedPointArray` apply; ``schemas/image3d.md`` has the numbers.
+#: Level 1 with 1 MiB Blosc blocks, not level 3 with Blosc's automatic
+#: blocks (issue 15): on the paper-size store (/tmp/bp12, 6 frames) level 3
+#: took 27 ms of CPU per frame to encode for 1.29 MB, level 1 with 1 MiB
+#: blocks 10.5 ms for 1.26 MB (bigger blocks give zstd more context, which
+#: more than makes up for the lower level) and decodes in 7.7 ms, not 8.6.
+#: ``blocksize`` is a parameter of the specification's blosc codec.
 FIXED_POINT_DTYPE = "int16"
-FIXED_POINT_CODEC = dict(cname="zstd", clevel=3, shuffle="bitshuffle", typesize=2)
+FIXED_POINT_CODEC = dict(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=2,
+                         blocksize=1 << 20)
 LOSSLESS_CODEC = dict(cname="lz4", clevel=5, shuffle="shuffle", typesize=4)
 
 
@@ -309,8 +316,9 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
     The array is ``(frame, v, u, xyz)`` mm with one chunk per frame. Inside a
     chunk the channels are stored as planes (``TransposeCodec``) so that each
     plane is a smooth image, then compressed with Blosc (:data:`FIXED_POINT_CODEC`:
-    zstd level 3 with bit shuffle, which groups the slowly varying high
-    bits of neighbouring int16 values; :data:`LOSSLESS_CODEC` for float32).
+    zstd level 1 in 1 MiB blocks with bit shuffle, which groups the slowly
+    varying high bits of neighbouring int16 values; :data:`LOSSLESS_CODEC`
+    for float32).
     With ``precision_mm`` the array's dtype is int16 holding
     ``round((x - offset_mm) / precision_mm)``, with the CF attributes
     ``scale_factor = precision_mm`` and ``add_offset = offset_mm``; write

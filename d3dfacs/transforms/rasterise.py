@@ -95,7 +95,9 @@ class Rasterise(Transform):
 
 
 TRANSFORM = Rasterise(
-    name="rasterise", version="1",
+    # Version 2: image3d is compressed with zstd level 1 in 1 MiB blosc blocks
+    # (d3dfacs.image3d.FIXED_POINT_CODEC); the stored values are unchanged.
+    name="rasterise", version="2",
     description="UV-to-3D images: the 3D position of every covered UV pixel, in mm.",
     params=(Param("precision_mm", float, 0.01, minimum=0.0, maximum=1.0,
                   help="fixed-point step of the stored 3D image in mm "
