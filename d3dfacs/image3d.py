@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import ParameterError
 from .raster import (DEGENERATE_AREA_PX2, fixed_point_int16, from_fixed_point_int16,
-                     rasterise_interpolate, uv_to_px)
+                     rasterise_fixed_point, rasterise_interpolate, uv_to_px)
 
 #: The default storage precision of 3D images (mm per int16 step).
 DEFAULT_PRECISION_MM = 0.01
@@ -126,17 +126,10 @@ def mesh_to_image3d(vertices_mm: np.ndarray, uvs: np.ndarray, faces_v: np.ndarra
     vertices are shared in ``faces_v``. Where UV triangles overlap (flipped
     faces fold the parameterisation over itself) the later face wins, too.
     """
-    vertices_mm = np.asarray(vertices_mm, dtype=np.float64)
-    uvs = np.asarray(uvs, dtype=np.float64)
-    if vertices_mm.ndim != 2 or vertices_mm.shape[1] != 3:
-        raise ParameterError(f"vertices_mm must have shape (n, 3), got {vertices_mm.shape}")
-    if uvs.ndim != 2 or uvs.shape[1] != 2:
-        raise ParameterError(f"uvs must have shape (m, 2), got {uvs.shape}")
-    faces_v = np.asarray(faces_v, dtype=np.int64)
-    faces_vt = faces_v if faces_vt is None else np.asarray(faces_vt, dtype=np.int64)
-    if faces_vt.shape != faces_v.shape:
-        raise ParameterError(f"faces_vt has shape {faces_vt.shape} but faces_v has shape "
-                             f"{faces_v.shape}; they must list the same triangles")
+    vertices_mm, uvs, faces_v, faces_vt = _mesh_arrays(
+        np.asarray(vertices_mm, dtype=np.float64), np.asarray(uvs, dtype=np.float64),
+        np.asarray(faces_v, dtype=np.int64),
+        None if faces_vt is None else np.asarray(faces_vt, dtype=np.int64))
     points_px = uv_to_px(uvs, shape)
     face_index, xyz_mm = rasterise_interpolate(points_px, faces_vt, faces_v, vertices_mm,
                                                shape)
@@ -148,10 +141,129 @@ def mesh_to_image3d(vertices_mm: np.ndarray, uvs: np.ndarray, faces_v: np.ndarra
         mask=mask,
         face_index=face_index,
         n_degenerate_faces=int((winding == 0).sum()),
-        # On a tie the OBJ convention (counter-clockwise) counts as correct.
-        n_flipped_faces=n_ccw if n_cw > n_ccw else n_cw,
+        n_flipped_faces=_n_flipped(n_ccw, n_cw),
         coverage=float(mask.mean()),
     )
+
+
+def _mesh_arrays(vertices_mm, uvs, faces_v, faces_vt):
+    """The mesh arrays as arrays of checked shapes (``faces_vt`` None means
+    ``faces_v``); dtypes are left as they are."""
+    vertices_mm, uvs, faces_v = np.asarray(vertices_mm), np.asarray(uvs), np.asarray(faces_v)
+    if vertices_mm.ndim != 2 or vertices_mm.shape[1] != 3:
+        raise ParameterError(f"vertices_mm must have shape (n, 3), got {vertices_mm.shape}")
+    if uvs.ndim != 2 or uvs.shape[1] != 2:
+        raise ParameterError(f"uvs must have shape (m, 2), got {uvs.shape}")
+    faces_vt = faces_v if faces_vt is None else np.asarray(faces_vt)
+    if faces_vt.shape != faces_v.shape:
+        raise ParameterError(f"faces_vt has shape {faces_vt.shape} but faces_v has shape "
+                             f"{faces_v.shape}; they must list the same triangles")
+    return vertices_mm, uvs, faces_v, faces_vt
+
+
+def _n_flipped(n_ccw: int, n_cw: int) -> int:
+    """Faces wound against the majority; on a tie the OBJ convention
+    (counter-clockwise) counts as correct."""
+    return n_ccw if n_cw > n_ccw else n_cw
+
+
+@dataclass(frozen=True)
+class FixedPointImage3D:
+    """A UV-to-3D image of one mesh, already in its stored int16 encoding.
+
+    Attributes
+    ----------
+    codes : (rows, cols, 3) int16
+        ``round((xyz_mm - offset_mm) / precision_mm)``, the stored values of
+        :func:`image3d_array_kwargs`; uncovered pixels hold the code of 0 mm.
+    mask, n_degenerate_faces, n_flipped_faces, coverage
+        As in :class:`Image3D`.
+    """
+
+    codes: np.ndarray
+    mask: np.ndarray
+    n_degenerate_faces: int
+    n_flipped_faces: int
+    coverage: float
+
+
+def mesh_to_image3d_fixed_point(vertices_mm: np.ndarray, uvs: np.ndarray, faces_v: np.ndarray,
+                                faces_vt: np.ndarray | None, shape: tuple[int, int],
+                                precision_mm: float = DEFAULT_PRECISION_MM,
+                                offset_mm: float = 0.0, *, source: str = "xyz_mm",
+                                out: FixedPointImage3D | None = None) -> FixedPointImage3D:
+    """:func:`mesh_to_image3d`, :func:`check_image3d_range` and the int16
+    encoding of :class:`FixedPointArray`, in one pass over the image.
+
+    ``codes`` is bit-identical to ``FixedPointArray.encode(mesh_to_image3d(
+    ...).xyz_mm)`` for an array of ``precision_mm``/``offset_mm``, and the
+    other fields equal :func:`mesh_to_image3d`'s; at 1024x1280 it costs
+    about half as much CPU, as no float32 image is made and scanned twice.
+
+    Parameters
+    ----------
+    vertices_mm, uvs, faces_v, faces_vt, shape
+        As for :func:`mesh_to_image3d` (float32 vertices and int32 faces are
+        used without copies).
+    precision_mm : float
+        Fixed-point step, mm (> 0).
+    offset_mm : float
+        Centre of the storable range, mm.
+    source : str
+        Name used in the range error's message.
+    out : FixedPointImage3D, optional
+        An earlier result of the same shape whose arrays are reused (and
+        overwritten): saves allocating two images per frame.
+
+    Returns
+    -------
+    FixedPointImage3D
+
+    Raises
+    ------
+    ParameterError
+        As :func:`check_image3d_range` would, for a value outside the
+        storable range or not finite.
+    """
+    if not precision_mm or not precision_mm > 0:
+        raise ParameterError(f"precision_mm must be > 0, got {precision_mm!r}")
+    vertices_mm, uvs, faces_v, faces_vt = _mesh_arrays(vertices_mm, uvs, faces_v, faces_vt)
+    if _fits_fixed_point(vertices_mm, precision_mm, offset_mm):
+        points_px = uv_to_px(uvs, shape)
+        codes, mask, n_ccw, n_cw = rasterise_fixed_point(
+            points_px, faces_vt, faces_v, vertices_mm, shape, offset_mm, 1.0 / precision_mm,
+            codes=None if out is None else out.codes, mask=None if out is None else out.mask)
+        n_faces = len(faces_v)
+        return FixedPointImage3D(codes=codes, mask=mask,
+                                 n_degenerate_faces=n_faces - n_ccw - n_cw,
+                                 n_flipped_faces=_n_flipped(n_ccw, n_cw),
+                                 coverage=np.count_nonzero(mask) / mask.size)
+    # Near or past the edge of the range: the float path, so that
+    # check_image3d_range decides and words the error exactly as before.
+    image = mesh_to_image3d(vertices_mm, uvs, faces_v, faces_vt, shape)
+    check_image3d_range(image.xyz_mm, precision_mm, offset_mm, source=source)
+    return FixedPointImage3D(
+        codes=fixed_point_int16(image.xyz_mm, offset_mm, 1.0 / precision_mm), mask=image.mask,
+        n_degenerate_faces=image.n_degenerate_faces, n_flipped_faces=image.n_flipped_faces,
+        coverage=image.coverage)
+
+
+def _fits_fixed_point(vertices_mm: np.ndarray, precision_mm: float, offset_mm: float) -> bool:
+    """Whether every interpolated value and the fill of 0 mm are surely storable.
+
+    Interpolated values lie between their corners' (barycentric weights
+    are >= -1e-9 and sum to 1), so finite vertices within ``limit - one
+    step`` of the offset keep every value at least half a step inside the
+    int16 range, whatever the float rounding.
+    """
+    safe_mm = (_INT16_MAX - 1) * precision_mm
+    if abs(offset_mm) > safe_mm:  # uncovered pixels store 0 mm
+        return False
+    if not vertices_mm.size:
+        return True
+    lo, hi = vertices_mm.min(), vertices_mm.max()
+    # NaN fails both comparisons.
+    return bool(float(hi) - offset_mm <= safe_mm and offset_mm - float(lo) <= safe_mm)
 
 
 def meshes_to_image3d(meshes: Iterable[Sequence[np.ndarray]], shape: tuple[int, int],

@@ -108,6 +108,61 @@ def _rasterise_interpolate(points, faces, faces_attr, attributes, height, width,
                 wb += dwb
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _code(value, offset, scale):
+    """_fixed_point's encoding of one float64 value rounded to float32."""
+    return np.int16(np.rint((np.float32(value) - offset) * scale))
+
+
+@numba.njit(cache=True, nogil=True)
+def _rasterise_fixed_point(points, faces, faces_xyz, xyz, height, width, offset, scale,
+                           codes, mask):
+    # _rasterise_interpolate's arithmetic for three channels, each value
+    # rounded to float32 and encoded with _fixed_point's float32 arithmetic,
+    # so the codes are bit-identical to fixed_point_int16 of that kernel's
+    # output; but no float32 image is written and read back.
+    n_ccw = n_cw = 0
+    for f in range(faces.shape[0]):
+        ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1 = _setup(
+            points, faces, f, height, width)
+        if not ok:
+            continue
+        # Pixel y runs down while t runs up: a negative pixel-space area is
+        # counter-clockwise in (s, t), as in d3dfacs.image3d._winding.
+        if inv_area < 0:
+            n_ccw += 1
+        else:
+            n_cw += 1
+        if x0 > x1 or y0 > y1:
+            continue
+        ia, ib, ic = faces_xyz[f, 0], faces_xyz[f, 1], faces_xyz[f, 2]
+        # Loaded once per face: the compiler cannot tell that the stores to
+        # codes never change xyz, so it would reload them at every pixel.
+        ax0, ax1, ax2 = np.float64(xyz[ia, 0]), np.float64(xyz[ia, 1]), np.float64(xyz[ia, 2])
+        bx0, bx1, bx2 = np.float64(xyz[ib, 0]), np.float64(xyz[ib, 1]), np.float64(xyz[ib, 2])
+        cx0, cx1, cx2 = np.float64(xyz[ic, 0]), np.float64(xyz[ic, 1]), np.float64(xyz[ic, 2])
+        dwa = (by - cy) * inv_area
+        dwb = (cy - ay) * inv_area
+        for y in range(y0, y1 + 1):
+            fx, fy = float(x0), float(y)
+            wa = ((bx - fx) * (cy - fy) - (by - fy) * (cx - fx)) * inv_area
+            wb = ((cx - fx) * (ay - fy) - (cy - fy) * (ax - fx)) * inv_area
+            inside = False
+            for x in range(x0, x1 + 1):
+                wc = 1.0 - wa - wb
+                if wa >= -_EDGE_EPS and wb >= -_EDGE_EPS and wc >= -_EDGE_EPS:
+                    inside = True
+                    mask[y, x] = True
+                    codes[y, x, 0] = _code(wa * ax0 + wb * bx0 + wc * cx0, offset, scale)
+                    codes[y, x, 1] = _code(wa * ax1 + wb * bx1 + wc * cx1, offset, scale)
+                    codes[y, x, 2] = _code(wa * ax2 + wb * bx2 + wc * cx2, offset, scale)
+                elif inside:
+                    break
+                wa += dwa
+                wb += dwb
+    return n_ccw, n_cw
+
+
 @numba.njit(cache=True, nogil=True)
 def _interpolate(face_index, barycentric, faces, attributes, fill, out):
     height, width = face_index.shape
@@ -302,6 +357,89 @@ def rasterise_interpolate(points_px: np.ndarray, faces: np.ndarray,
     return face_index, values
 
 
+def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: np.ndarray,
+                          xyz: np.ndarray, shape: tuple[int, int], offset: float, scale: float,
+                          *, codes: np.ndarray | None = None, mask: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """:func:`rasterise_interpolate` of xyz and :func:`fixed_point_int16`, in one pass.
+
+    ``codes`` is bit-identical to ``fixed_point_int16(rasterise_interpolate(
+    points_px, faces, faces_xyz, xyz, shape)[1], offset, scale)`` and
+    ``mask`` to that ``face_index >= 0``, at the cost of the float kernel
+    alone: no float32 image is made, then read back to be encoded.
+
+    Interpolated values lie between their corners' (up to the edge
+    tolerance), so every code fits int16 if every row of ``xyz`` is finite
+    and within ``32766 / scale`` of ``offset``; callers must check that
+    (:func:`d3dfacs.image3d.mesh_to_image3d_fixed_point` does), as a value
+    outside the range would wrap.
+
+    Parameters
+    ----------
+    points_px : (n_points, 2) float array
+        Triangle corners as ``(x, y)`` pixels.
+    faces, faces_xyz : (n_faces, 3) int arrays
+        As ``faces``/``faces_attr`` of :func:`rasterise_interpolate`; int32
+        is used without a copy.
+    xyz : (n, 3) float array
+        Interpolated in float64 (float32 is used without a copy and widened
+        exactly), rounded to float32, then encoded.
+    shape : (height, width)
+    offset, scale : float
+        Stored integer = round((value - offset) * scale), in float32.
+    codes : (height, width, 3) int16 array, optional
+        Reused for the output (filled first), to save allocating and
+        faulting in a fresh image per frame.
+    mask : (height, width) bool array, optional
+        Reused likewise.
+
+    Returns
+    -------
+    codes : (height, width, 3) int16
+        Uncovered pixels hold the code of 0.0.
+    mask : (height, width) bool
+        Pixels some non-degenerate face covers.
+    n_ccw, n_cw : int
+        Non-degenerate faces counter-clockwise and clockwise in OBJ
+        ``(s, t)`` (:func:`d3dfacs.image3d.uv_face_orientation` > 0, < 0).
+    """
+    height, width = _shape(shape)
+    points_px = _points(points_px)
+    faces = _faces(faces, len(points_px), "faces", keep_int32=True)
+    xyz = np.asarray(xyz)
+    xyz = np.ascontiguousarray(xyz, dtype=xyz.dtype if xyz.dtype == np.float32 else np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ParameterError(f"xyz must have shape (n, 3), got {xyz.shape}")
+    faces_xyz = _faces(faces_xyz, len(xyz), "faces_xyz", keep_int32=True)
+    if faces_xyz.shape != faces.shape:
+        raise ParameterError(f"faces_xyz has shape {faces_xyz.shape} but faces has "
+                             f"shape {faces.shape}; they must describe the same triangles")
+    offset32, scale32 = np.float32(offset), np.float32(scale)
+    fill = _code_of_zero(offset32, scale32)
+    codes = _reuse(codes, (height, width, 3), np.int16, fill)
+    mask = _reuse(mask, (height, width), np.bool_, False)
+    n_ccw, n_cw = _rasterise_fixed_point(points_px, faces, faces_xyz, xyz, height, width,
+                                         offset32, scale32, codes, mask)
+    return codes, mask, int(n_ccw), int(n_cw)
+
+
+def _code_of_zero(offset: np.float32, scale: np.float32) -> np.int16:
+    """The code of 0.0 (the fill of uncovered pixels), as _fixed_point makes it."""
+    return np.int16(np.rint((np.float32(0.0) - offset) * scale))
+
+
+def _reuse(buffer, shape, dtype, fill) -> np.ndarray:
+    """``buffer`` (a new array if None) filled with ``fill``; one of another
+    shape, dtype or memory layout is refused, as the kernels index it raw."""
+    if buffer is None:
+        return np.full(shape, fill, dtype=dtype)
+    if buffer.shape != shape or buffer.dtype != dtype or not buffer.flags.c_contiguous:
+        raise ParameterError(f"output buffer must be a C-contiguous {np.dtype(dtype)} array "
+                             f"of shape {shape}, got {buffer.dtype} {buffer.shape}")
+    buffer.fill(fill)
+    return buffer
+
+
 def _shape(shape) -> tuple[int, int]:
     if len(shape) != 2 or int(shape[0]) < 1 or int(shape[1]) < 1:
         raise ParameterError(f"shape must be (height, width) with both >= 1, got {shape!r}")
@@ -315,12 +453,15 @@ def _points(points_px) -> np.ndarray:
     return points_px
 
 
-def _faces(faces, n_points: int, name: str) -> np.ndarray:
-    """Contiguous int64 faces, checked to index ``n_points`` points.
+def _faces(faces, n_points: int, name: str, *, keep_int32: bool = False) -> np.ndarray:
+    """Contiguous int64 faces (or int32 ones as they are, with ``keep_int32``),
+    checked to index ``n_points`` points.
 
     The kernels do not bounds-check, so a bad index must be caught here.
     """
-    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    faces = np.asarray(faces)
+    keep = keep_int32 and faces.dtype == np.int32
+    faces = np.ascontiguousarray(faces, dtype=np.int32 if keep else np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ParameterError(f"{name} must have shape (n_faces, 3), got {faces.shape}")
     if faces.size and (faces.min() < 0 or faces.max() >= n_points):

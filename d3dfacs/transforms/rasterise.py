@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import (check_image3d_range, image3d_array_kwargs, mask_array_kwargs,
-                       mesh_to_image3d)
+from ..image3d import (FixedPointArray, check_image3d_range, image3d_array_kwargs,
+                       mask_array_kwargs, mesh_to_image3d, mesh_to_image3d_fixed_point)
 from .base import RAW_STEP, OutputSpec, Param, Transform
 
 
@@ -77,11 +77,21 @@ class Rasterise(Transform):
         flipped = np.zeros(n_frames, np.int32)
         coverage = np.zeros(n_frames, np.float32)
         meshes = _RaggedMeshes(inputs)
+        result = None
         for index in range(n_frames):
-            result = mesh_to_image3d(*meshes(index), (rows, cols))
-            check_image3d_range(result.xyz_mm, params["precision_mm"] or None,
-                                source=f"{inputs.sequence['sequence_id']} frame {index} xyz_mm")
-            image3d[index] = result.xyz_mm
+            source = f"{inputs.sequence['sequence_id']} frame {index} xyz_mm"
+            if isinstance(image3d, FixedPointArray):
+                # The kernel writes the stored int16 codes (and reuses the
+                # previous frame's buffers), so there is no float32 image
+                # to check and encode.
+                result = mesh_to_image3d_fixed_point(
+                    *meshes(index), (rows, cols), float(image3d.attrs["scale_factor"]),
+                    image3d.offset, source=source, out=result)
+                image3d.array[index] = result.codes
+            else:
+                result = mesh_to_image3d(*meshes(index), (rows, cols))
+                check_image3d_range(result.xyz_mm, None, source=source)
+                image3d[index] = result.xyz_mm
             mask[index] = result.mask
             degenerate[index] = result.n_degenerate_faces
             flipped[index] = result.n_flipped_faces
