@@ -116,11 +116,12 @@ def _code(value, offset, scale):
 
 @numba.njit(cache=True, nogil=True)
 def _rasterise_fixed_point(points, faces, faces_xyz, xyz, height, width, offset, scale,
-                           codes, mask):
+                           planes, mask):
     # _rasterise_interpolate's arithmetic for three channels, each value
     # rounded to float32 and encoded with _fixed_point's float32 arithmetic,
     # so the codes are bit-identical to fixed_point_int16 of that kernel's
-    # output; but no float32 image is written and read back.
+    # output; but no float32 image is written and read back. planes is
+    # (3, height, width): x, y, z as the stored chunks hold them.
     n_ccw = n_cw = 0
     for f in range(faces.shape[0]):
         ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1 = _setup(
@@ -137,7 +138,7 @@ def _rasterise_fixed_point(points, faces, faces_xyz, xyz, height, width, offset,
             continue
         ia, ib, ic = faces_xyz[f, 0], faces_xyz[f, 1], faces_xyz[f, 2]
         # Loaded once per face: the compiler cannot tell that the stores to
-        # codes never change xyz, so it would reload them at every pixel.
+        # planes never change xyz, so it would reload them at every pixel.
         ax0, ax1, ax2 = np.float64(xyz[ia, 0]), np.float64(xyz[ia, 1]), np.float64(xyz[ia, 2])
         bx0, bx1, bx2 = np.float64(xyz[ib, 0]), np.float64(xyz[ib, 1]), np.float64(xyz[ib, 2])
         cx0, cx1, cx2 = np.float64(xyz[ic, 0]), np.float64(xyz[ic, 1]), np.float64(xyz[ic, 2])
@@ -153,9 +154,9 @@ def _rasterise_fixed_point(points, faces, faces_xyz, xyz, height, width, offset,
                 if wa >= -_EDGE_EPS and wb >= -_EDGE_EPS and wc >= -_EDGE_EPS:
                     inside = True
                     mask[y, x] = True
-                    codes[y, x, 0] = _code(wa * ax0 + wb * bx0 + wc * cx0, offset, scale)
-                    codes[y, x, 1] = _code(wa * ax1 + wb * bx1 + wc * cx1, offset, scale)
-                    codes[y, x, 2] = _code(wa * ax2 + wb * bx2 + wc * cx2, offset, scale)
+                    planes[0, y, x] = _code(wa * ax0 + wb * bx0 + wc * cx0, offset, scale)
+                    planes[1, y, x] = _code(wa * ax1 + wb * bx1 + wc * cx1, offset, scale)
+                    planes[2, y, x] = _code(wa * ax2 + wb * bx2 + wc * cx2, offset, scale)
                 elif inside:
                     break
                 wa += dwa
@@ -388,15 +389,19 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     offset, scale : float
         Stored integer = round((value - offset) * scale), in float32.
     codes : (height, width, 3) int16 array, optional
-        Reused for the output (filled first), to save allocating and
-        faulting in a fresh image per frame.
+        A ``codes`` this function returned, reused for the output (filled
+        first), to save allocating and faulting in a fresh image per frame.
     mask : (height, width) bool array, optional
         Reused likewise.
 
     Returns
     -------
     codes : (height, width, 3) int16
-        Uncovered pixels hold the code of 0.0.
+        Uncovered pixels hold the code of 0.0. A view of x, y, z planes
+        (``codes.transpose(2, 0, 1)`` is C-contiguous), the order of the
+        stored chunks (:func:`d3dfacs.image3d.image3d_array_kwargs`), so
+        that zarr writes ``codes[None]`` as a whole chunk without a
+        transposing copy.
     mask : (height, width) bool
         Pixels some non-degenerate face covers.
     n_ccw, n_cw : int
@@ -416,11 +421,12 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
                              f"shape {faces.shape}; they must describe the same triangles")
     offset32, scale32 = np.float32(offset), np.float32(scale)
     fill = _code_of_zero(offset32, scale32)
-    codes = _reuse(codes, (height, width, 3), np.int16, fill)
+    planes = _reuse(None if codes is None else codes.transpose(2, 0, 1), (3, height, width),
+                    np.int16, fill)
     mask = _reuse(mask, (height, width), np.bool_, False)
     n_ccw, n_cw = _rasterise_fixed_point(points_px, faces, faces_xyz, xyz, height, width,
-                                         offset32, scale32, codes, mask)
-    return codes, mask, int(n_ccw), int(n_cw)
+                                         offset32, scale32, planes, mask)
+    return planes.transpose(1, 2, 0), mask, int(n_ccw), int(n_cw)
 
 
 def _code_of_zero(offset: np.float32, scale: np.float32) -> np.int16:

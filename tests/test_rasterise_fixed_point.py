@@ -125,7 +125,9 @@ def test_reused_buffers_hold_only_the_new_frame():
     second = (second[0] + 5.0, second[1] * 0.5 + 0.25, second[2], second[3])
     previous = mesh_to_image3d_fixed_point(*first, shape, 0.01)
     reused = mesh_to_image3d_fixed_point(*second, shape, 0.01, out=previous)
-    assert reused.codes is previous.codes and reused.mask is previous.mask
+    assert np.shares_memory(reused.codes, previous.codes) and reused.mask is previous.mask
+    # x, y, z planes in memory, as the stored chunks hold them.
+    assert reused.codes.transpose(2, 0, 1).flags.c_contiguous
     fresh = mesh_to_image3d_fixed_point(*second, shape, 0.01)
     np.testing.assert_array_equal(reused.codes, fresh.codes)
     np.testing.assert_array_equal(reused.mask, fresh.mask)

@@ -14,6 +14,7 @@ from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError
 from d3dfacs.image3d import image3d_error_bound_mm, mesh_to_image3d
 from d3dfacs.ingest import ingest
+from d3dfacs.raster import fixed_point_int16
 from d3dfacs.store import Store
 from d3dfacs.transforms import get_transform, run
 from d3dfacs.transforms.provenance import lineage, status
@@ -83,6 +84,14 @@ def test_rasterise_stores_the_3d_image_within_the_encoding_bound(store):
             np.testing.assert_array_equal(mask[index], expected.mask)
             error = np.abs(image3d[index][expected.mask] - expected.xyz_mm[expected.mask])
             assert error.max() <= bound
+            # The stored codes are the float path's, bit for bit (the
+            # transform encodes inside its kernel; issue 15).
+            np.testing.assert_array_equal(image3d.array[index],
+                                          fixed_point_int16(expected.xyz_mm, 0.0, 1 / 0.01))
+            counts = [store.open_array(f"{prefix}/{name}")[index] for name in
+                      ("degenerate_faces", "flipped_faces", "coverage")]
+            assert counts == [expected.n_degenerate_faces, expected.n_flipped_faces,
+                              np.float32(expected.coverage)]
             # the face covers a good part of the UV map
             assert 0.2 < expected.mask.mean() < 0.95
 
