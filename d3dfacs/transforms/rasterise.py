@@ -21,13 +21,15 @@ class _RaggedMeshes:
     frame (opening a zarr array reads its metadata), and rows are read in
     blocks of several frames, about ``BLOCK_CHUNKS`` stored chunks each, so
     that a chunk shared by consecutive frames is decompressed once, not
-    once per frame; memory stays at a few MB per array whatever the
-    sequence's length.
+    once per frame; memory stays at ~16 MB per array whatever the
+    sequence's length. 16 chunks, not 4 (issue 15): on the paper-size
+    store reading cost 6.5 ms/frame instead of 7.4 (reading whole arrays
+    at once, 5.4).
     """
 
     _ROWS = {"vertices_mm": "vertex_offsets", "uvs": "uv_offsets",
              "faces_v": "face_offsets", "faces_vt": "face_offsets"}
-    BLOCK_CHUNKS = 4
+    BLOCK_CHUNKS = 16
 
     def __init__(self, inputs):
         self.arrays = {name: inputs.array(RAW_STEP, name) for name in self._ROWS}
@@ -95,7 +97,7 @@ class Rasterise(Transform):
                 result = mesh_to_image3d(*meshes(index), (rows, cols))
                 check_image3d_range(result.xyz_mm, None, source=source)
                 image3d[index] = result.xyz_mm
-            mask[index] = result.mask
+            mask[index:index + 1] = result.mask[None]
             degenerate[index] = result.n_degenerate_faces
             flipped[index] = result.n_flipped_faces
             coverage[index] = result.coverage
