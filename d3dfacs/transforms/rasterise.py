@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import (check_image3d_range, image3d_array_kwargs, mask_array_kwargs,
-                       mesh_to_image3d)
+from ..image3d import (FixedPointArray, check_image3d_range, image3d_array_kwargs,
+                       mask_array_kwargs, mesh_to_image3d, mesh_to_image3d_fixed_point)
 from .base import RAW_STEP, OutputSpec, Param, Transform
 
 
@@ -21,13 +21,15 @@ class _RaggedMeshes:
     frame (opening a zarr array reads its metadata), and rows are read in
     blocks of several frames, about ``BLOCK_CHUNKS`` stored chunks each, so
     that a chunk shared by consecutive frames is decompressed once, not
-    once per frame; memory stays at a few MB per array whatever the
-    sequence's length.
+    once per frame; memory stays at ~16 MB per array whatever the
+    sequence's length. 16 chunks, not 4 (issue 15): on the paper-size
+    store reading cost 6.5 ms/frame instead of 7.4 (reading whole arrays
+    at once, 5.4).
     """
 
     _ROWS = {"vertices_mm": "vertex_offsets", "uvs": "uv_offsets",
              "faces_v": "face_offsets", "faces_vt": "face_offsets"}
-    BLOCK_CHUNKS = 4
+    BLOCK_CHUNKS = 16
 
     def __init__(self, inputs):
         self.arrays = {name: inputs.array(RAW_STEP, name) for name in self._ROWS}
@@ -77,12 +79,25 @@ class Rasterise(Transform):
         flipped = np.zeros(n_frames, np.int32)
         coverage = np.zeros(n_frames, np.float32)
         meshes = _RaggedMeshes(inputs)
+        result = None
         for index in range(n_frames):
-            result = mesh_to_image3d(*meshes(index), (rows, cols))
-            check_image3d_range(result.xyz_mm, params["precision_mm"] or None,
-                                source=f"{inputs.sequence['sequence_id']} frame {index} xyz_mm")
-            image3d[index] = result.xyz_mm
-            mask[index] = result.mask
+            source = f"{inputs.sequence['sequence_id']} frame {index} xyz_mm"
+            if isinstance(image3d, FixedPointArray):
+                # The kernel writes the stored int16 codes (and reuses the
+                # previous frame's buffers), so there is no float32 image
+                # to check and encode.
+                result = mesh_to_image3d_fixed_point(
+                    *meshes(index), (rows, cols), float(image3d.attrs["scale_factor"]),
+                    image3d.offset, source=source, out=result)
+                # A whole chunk, in the chunk's shape: zarr then encodes the
+                # codes' x, y, z planes as they lie in memory, with no copy
+                # into a fresh chunk and no transposing copy (6 ms a frame).
+                image3d.array[index:index + 1] = result.codes[None]
+            else:
+                result = mesh_to_image3d(*meshes(index), (rows, cols))
+                check_image3d_range(result.xyz_mm, None, source=source)
+                image3d[index] = result.xyz_mm
+            mask[index:index + 1] = result.mask[None]
             degenerate[index] = result.n_degenerate_faces
             flipped[index] = result.n_flipped_faces
             coverage[index] = result.coverage
@@ -95,7 +110,9 @@ class Rasterise(Transform):
 
 
 TRANSFORM = Rasterise(
-    name="rasterise", version="1",
+    # Version 2: image3d is compressed with zstd level 1 in 1 MiB blosc blocks
+    # (d3dfacs.image3d.FIXED_POINT_CODEC); the stored values are unchanged.
+    name="rasterise", version="2",
     description="UV-to-3D images: the 3D position of every covered UV pixel, in mm.",
     params=(Param("precision_mm", float, 0.01, minimum=0.0, maximum=1.0,
                   help="fixed-point step of the stored 3D image in mm "
