@@ -39,6 +39,29 @@ def test_compose_translations_adds_them():
     assert np.abs(ab - (identity_warp(shape) + np.float32([1.75, -1.25]))).max() < 1e-4
 
 
+def test_compose_of_a_displacement_agrees_with_the_analytic_chain():
+    """compose_displacement(d, w) = w + d(w): against the analytic value for a
+    linear displacement (bilinear interpolation is exact on linear fields),
+    from a warp and from its planes, and at a few points alone."""
+    from d3dfacs.registration.warp import compose_displacement
+    shape = (40, 60)
+    grid = identity_warp(shape).astype(np.float64)
+    d = np.stack([0.02 * grid[..., 0] - 0.5, 0.01 * grid[..., 1] + 0.03 * grid[..., 0]], -1)
+    w = smooth_warp(shape, 2.0)
+    inside = (w[..., 0] >= 0) & (w[..., 0] <= 59) & (w[..., 1] >= 0) & (w[..., 1] <= 39)
+    wx, wy = w[..., 0].astype(np.float64), w[..., 1].astype(np.float64)
+    expected = w + np.stack([0.02 * wx - 0.5, 0.01 * wy + 0.03 * wx], -1)
+    out = compose_displacement(d.astype(np.float32), w)
+    assert np.abs(out - expected)[inside].max() < 2e-3          # cv2's 1/32-px weights at most
+    planes = (np.ascontiguousarray(w[..., 0]), np.ascontiguousarray(w[..., 1]))
+    np.testing.assert_array_equal(compose_displacement(d.astype(np.float32), planes), out)
+    np.testing.assert_allclose(compose(grid.astype(np.float32) + d.astype(np.float32), w), out,
+                               atol=1e-4)
+    points = tuple(p[5:9, 7:8].reshape(-1, 1).copy() for p in planes)
+    np.testing.assert_array_equal(compose_displacement(d.astype(np.float32), points)[:, 0],
+                                  out[5:9, 7])
+
+
 def test_invert_then_compose_gives_identity():
     shape = (60, 80)
     w = smooth_warp(shape, 2.0)

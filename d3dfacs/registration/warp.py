@@ -291,10 +291,35 @@ def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:
         points just outside do not collapse to zero.
     """
     warp_a_to_b = check_warp(warp_a_to_b, "warp_a_to_b")
-    warp_b_to_c = check_warp(warp_b_to_c, "warp_b_to_c")
-    displacement = warp_a_to_b - _identity(*warp_a_to_b.shape[:2])
-    moved = resample(displacement, warp_b_to_c, border="replicate")
-    return warp_b_to_c + moved
+    return compose_displacement(warp_a_to_b - _identity(*warp_a_to_b.shape[:2]), warp_b_to_c)
+
+
+def compose_displacement(displacement_a_to_b: np.ndarray, warp_b_to_c) -> np.ndarray:
+    """:func:`compose` given ``warp_a_to_b - identity`` (what a compact warp
+    decodes to first), or with ``warp_b_to_c`` as its ``(x, y)`` planes.
+
+    Parameters
+    ----------
+    displacement_a_to_b : (rows_b, cols_b, 2) float32
+        px.
+    warp_b_to_c : (rows_c, cols_c, 2) float, or a pair of (rows_c, cols_c)
+        float32 C-contiguous planes (``x``, ``y``: reused for many frames,
+        cv2 copies strided maps on every call)
+
+    Returns
+    -------
+    (rows_c, cols_c, 2) float32
+    """
+    if isinstance(warp_b_to_c, tuple):
+        x, y = warp_b_to_c
+        out = np.stack([x, y], axis=-1)
+    else:
+        out = check_warp(warp_b_to_c, "warp_b_to_c").copy()
+        x, y = np.ascontiguousarray(out[..., 0]), np.ascontiguousarray(out[..., 1])
+    moved = cv2.remap(np.ascontiguousarray(displacement_a_to_b, np.float32), x, y,
+                      interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out += moved.reshape(out.shape)
+    return out
 
 
 def invert_warp(warp: np.ndarray, *, iterations: int = 20) -> np.ndarray:

@@ -193,6 +193,17 @@ def decode_warp(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int
         Positions ``(x, y)`` px, within ``max(tolerance_px, step_px / 2)``
         of the (margin-clamped) encoded warp.
     """
+    rows, cols = int(shape[0]), int(shape[1])
+    displacement = decode_displacement(nodes, residual, shape, factor, step_px)
+    return np.add(displacement, _identity(rows, cols), out=displacement)
+
+
+def decode_displacement(nodes: np.ndarray, residual: np.ndarray | None,
+                        shape: tuple[int, int], factor: int = DEFAULT_FACTOR,
+                        step_px: float = DEFAULT_STEP_PX) -> np.ndarray:
+    """:func:`decode_warp` minus the identity: ``(rows, cols, 2)`` float32 px,
+    what :func:`~d3dfacs.registration.warp.compose` resamples (made
+    directly, not as ``(identity + d) - identity``)."""
     factor = _check_factor(factor)
     rows, cols = int(shape[0]), int(shape[1])
     expected = (node_count(rows, factor), node_count(cols, factor), 2)
@@ -200,15 +211,14 @@ def decode_warp(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int
         raise ParameterError(f"decode_warp: nodes of shape {tuple(nodes.shape)} do not encode "
                              f"a {rows}x{cols} warp at factor {factor} (expected {expected})")
     step = np.float32(step_px)
-    warp = np.add(_upsample(np.asarray(nodes, np.float32) * step, (rows, cols), factor),
-                  _identity(rows, cols))
+    displacement = np.array(_upsample(np.asarray(nodes, np.float32) * step, (rows, cols), factor))
     if residual is not None:  # mostly 0: add where it is not
-        flat = warp.reshape(-1, 2)
+        flat = displacement.reshape(-1, 2)
         for k in range(2):
             plane = np.asarray(residual[k]).reshape(-1)
             where = np.flatnonzero(plane)
             flat[where, k] += plane[where] * step
-    return warp
+    return displacement
 
 
 @lru_cache(maxsize=4)

@@ -30,8 +30,8 @@ import threading
 import numpy as np
 
 from ..errors import StoreError
-from ..registration.warp import MaskedResampler, compose
-from ..registration.warp_codec import decode_warp
+from ..registration.warp import MaskedResampler, compose_displacement
+from ..registration.warp_codec import decode_displacement, decode_warp
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
 WARP_FIELD = "warp_field"
@@ -223,6 +223,11 @@ class Renderings:
         return decode_warp(self.field[index], self.residual[index], (self.rows, self.cols),
                            self.factor, self.step_px)
 
+    def displacement(self, index: int) -> np.ndarray:
+        """``warp(index)`` minus the identity, (rows, cols, 2) float32 px."""
+        return decode_displacement(self.field[index], self.residual[index],
+                                   (self.rows, self.cols), self.factor, self.step_px)
+
     def frame(self, index: int, name: str) -> np.ndarray:
         """Frame ``index`` of rendering ``name``."""
         if name == "warp":
@@ -303,19 +308,24 @@ class ComposedRenderings(Renderings):
         self.n_frames = self.frame_warps.n_frames
         self._template = None
 
-    def template(self) -> np.ndarray:
-        """The decoded template warp, (rows, cols, 2) float32 px (decoded once)."""
+    def template(self) -> tuple[np.ndarray, np.ndarray]:
+        """The decoded template warp's ``x`` and ``y`` planes, (rows, cols)
+        float32 px each (decoded once, contiguous for cv2)."""
         if self._template is None:
-            self._template = decode_warp(self.field[0], self.residual[0], (self.rows, self.cols),
-                                         self.factor, self.step_px)
+            warp = decode_warp(self.field[0], self.residual[0], (self.rows, self.cols),
+                               self.factor, self.step_px)
+            self._template = (np.ascontiguousarray(warp[..., 0]),
+                              np.ascontiguousarray(warp[..., 1]))
         return self._template
 
     def warp(self, index: int) -> np.ndarray:
-        return compose(self.frame_warps.warp(index), self.template())
+        return compose_displacement(self.frame_warps.displacement(index), self.template())
 
     def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         # compose() at those pixels only: the Step-2 warp where the template sends them.
-        return compose(self.frame_warps.warp(index), self.template()[rows, cols][:, None])[:, 0]
+        x, y = self.template()
+        points = (x[rows, cols].reshape(-1, 1), y[rows, cols].reshape(-1, 1))
+        return compose_displacement(self.frame_warps.displacement(index), points)[:, 0]
 
 
 _DTYPES = {"warp": np.float32, "texture": np.uint8, "image3d": np.float32, "mask": np.bool_}
