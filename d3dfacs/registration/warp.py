@@ -190,24 +190,28 @@ class MaskedResampler:
     ----------
     mask : (rows_a, cols_a) bool
         Where the images hold a value.
-    warp : (rows_b, cols_b, 2) float
+    warp : (rows_b, cols_b, 2) float, or its ``(x, y)`` planes
         Positions in ``a`` (``(x, y)`` px) of every output pixel; a
-        ``(n, 1, 2)`` warp samples ``n`` points.
+        ``(n, 1, 2)`` warp samples ``n`` points. Planes (each ``(rows_b,
+        cols_b)`` float32, C-contiguous) are used as they are.
     min_weight : float
         As :func:`resample_masked`.
     """
 
     def __init__(self, mask: np.ndarray, warp: np.ndarray, *, min_weight: float = 0.5):
-        warp = check_warp(warp)
-        self.x = np.ascontiguousarray(warp[..., 0])
-        self.y = np.ascontiguousarray(warp[..., 1])
+        if isinstance(warp, tuple):
+            self.x, self.y = (np.ascontiguousarray(p, np.float32) for p in warp)
+        else:
+            warp = check_warp(warp)
+            self.x = np.ascontiguousarray(warp[..., 0])
+            self.y = np.ascontiguousarray(warp[..., 1])
         # Fixed-point maps (1/32 px) converted once serve the integer images:
         # their remap takes ~40% less time than from float maps; a float32
         # plane, the weight, is remapped faster from the float maps.
         self.coverage = np.asarray(mask, bool).astype(np.uint8)
         # A few points (Step 4's grid): every one averaged by gathering its four
         # neighbours, nothing done at the source's size.
-        self._points = warp.shape[0] * warp.shape[1] * 8 <= self.coverage.size
+        self._points = self.x.size * 8 <= self.coverage.size
         if self._points:
             weight = self._gather(np.ones(self.coverage.shape + (1,), np.float32),
                                   np.arange(self.x.size))[:, 0].reshape(self.x.shape)
@@ -310,16 +314,25 @@ def compose_displacement(displacement_a_to_b: np.ndarray, warp_b_to_c) -> np.nda
     -------
     (rows_c, cols_c, 2) float32
     """
+    planes = compose_planes(tuple(np.moveaxis(np.asarray(displacement_a_to_b, np.float32), -1, 0)),
+                            warp_b_to_c)
+    return np.stack(planes, axis=-1)
+
+
+def compose_planes(displacement_a_to_b: tuple[np.ndarray, np.ndarray], warp_b_to_c):
+    """:func:`compose_displacement` with the displacement as its ``x`` and
+    ``y`` planes, returning the composed warp's planes (each ``(rows_c,
+    cols_c)`` float32, C-contiguous: ready for another remap)."""
     if isinstance(warp_b_to_c, tuple):
-        x, y = warp_b_to_c
-        out = np.stack([x, y], axis=-1)
+        x, y = (np.ascontiguousarray(p, np.float32) for p in warp_b_to_c)
     else:
-        out = check_warp(warp_b_to_c, "warp_b_to_c").copy()
-        x, y = np.ascontiguousarray(out[..., 0]), np.ascontiguousarray(out[..., 1])
-    moved = cv2.remap(np.ascontiguousarray(displacement_a_to_b, np.float32), x, y,
-                      interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    out += moved.reshape(out.shape)
-    return out
+        warp_b_to_c = check_warp(warp_b_to_c, "warp_b_to_c")
+        x, y = np.ascontiguousarray(warp_b_to_c[..., 0]), np.ascontiguousarray(warp_b_to_c[..., 1])
+    # Beyond b's edge the displacement is held (replicated), as compose() documents.
+    return tuple(np.add(base, cv2.remap(np.ascontiguousarray(d), x, y,
+                                         interpolation=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REPLICATE).reshape(base.shape))
+                 for base, d in zip((x, y), displacement_a_to_b))
 
 
 def invert_warp(warp: np.ndarray, *, iterations: int = 20) -> np.ndarray:

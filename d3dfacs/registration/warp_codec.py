@@ -193,17 +193,24 @@ def decode_warp(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int
         Positions ``(x, y)`` px, within ``max(tolerance_px, step_px / 2)``
         of the (margin-clamped) encoded warp.
     """
-    rows, cols = int(shape[0]), int(shape[1])
-    displacement = decode_displacement(nodes, residual, shape, factor, step_px)
-    return np.add(displacement, _identity(rows, cols), out=displacement)
+    return np.stack(decode_planes(nodes, residual, shape, factor, step_px), axis=-1)
 
 
 def decode_displacement(nodes: np.ndarray, residual: np.ndarray | None,
                         shape: tuple[int, int], factor: int = DEFAULT_FACTOR,
                         step_px: float = DEFAULT_STEP_PX) -> np.ndarray:
-    """:func:`decode_warp` minus the identity: ``(rows, cols, 2)`` float32 px,
-    what :func:`~d3dfacs.registration.warp.compose` resamples (made
-    directly, not as ``(identity + d) - identity``)."""
+    """:func:`decode_warp` minus the identity: ``(rows, cols, 2)`` float32 px
+    (made directly, not as ``(identity + d) - identity``)."""
+    return np.stack(decode_planes(nodes, residual, shape, factor, step_px, identity=False),
+                    axis=-1)
+
+
+def decode_planes(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int, int],
+                  factor: int = DEFAULT_FACTOR, step_px: float = DEFAULT_STEP_PX, *,
+                  identity: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`decode_warp` as its ``x`` and ``y`` planes, each ``(rows, cols)``
+    float32 px and C-contiguous (what ``cv2.remap`` takes without a copy);
+    with ``identity=False`` the displacement's planes."""
     factor = _check_factor(factor)
     rows, cols = int(shape[0]), int(shape[1])
     expected = (node_count(rows, factor), node_count(cols, factor), 2)
@@ -211,21 +218,23 @@ def decode_displacement(nodes: np.ndarray, residual: np.ndarray | None,
         raise ParameterError(f"decode_warp: nodes of shape {tuple(nodes.shape)} do not encode "
                              f"a {rows}x{cols} warp at factor {factor} (expected {expected})")
     step = np.float32(step_px)
-    displacement = np.array(_upsample(np.asarray(nodes, np.float32) * step, (rows, cols), factor))
-    if residual is not None:  # mostly 0: add where it is not
-        flat = displacement.reshape(-1, 2)
-        for k in range(2):
-            plane = np.asarray(residual[k]).reshape(-1)
-            where = np.flatnonzero(plane)
-            flat[where, k] += plane[where] * step
-    return displacement
+    planes = []
+    for k in range(2):
+        coarse = _upsample(np.asarray(nodes[..., k], np.float32) * step, (rows, cols), factor)
+        plane = np.add(coarse, _identity_planes(rows, cols)[k]) if identity else np.array(coarse)
+        if residual is not None:  # mostly 0: add where it is not
+            codes = np.asarray(residual[k]).reshape(-1)
+            where = np.flatnonzero(codes)
+            plane.reshape(-1)[where] += codes[where] * step
+        planes.append(plane)
+    return planes[0], planes[1]
 
 
 @lru_cache(maxsize=4)
-def _identity(rows: int, cols: int) -> np.ndarray:
-    grid = _identity_added(np.zeros((rows, cols, 2), np.float32))
-    grid.flags.writeable = False  # shared by every decode of this shape
-    return grid
+def _identity_planes(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    x = np.broadcast_to(np.arange(cols, dtype=np.float32)[None, :], (rows, cols))
+    y = np.broadcast_to(np.arange(rows, dtype=np.float32)[:, None], (rows, cols))
+    return x, y  # read-only broadcasts: shared by every decode of this shape
 
 
 def error_bound_px(tolerance_px: float = DEFAULT_TOLERANCE_PX,

@@ -30,8 +30,8 @@ import threading
 import numpy as np
 
 from ..errors import StoreError
-from ..registration.warp import MaskedResampler, compose_displacement
-from ..registration.warp_codec import decode_displacement, decode_warp
+from ..registration.warp import MaskedResampler, compose_planes
+from ..registration.warp_codec import decode_planes, decode_warp
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
 WARP_FIELD = "warp_field"
@@ -220,13 +220,18 @@ class Renderings:
 
     def warp(self, index: int) -> np.ndarray:
         """Frame ``index``'s decoded warp, (rows, cols, 2) float32 px."""
-        return decode_warp(self.field[index], self.residual[index], (self.rows, self.cols),
-                           self.factor, self.step_px)
+        return np.stack(self.planes(index), axis=-1)
 
-    def displacement(self, index: int) -> np.ndarray:
-        """``warp(index)`` minus the identity, (rows, cols, 2) float32 px."""
-        return decode_displacement(self.field[index], self.residual[index],
-                                   (self.rows, self.cols), self.factor, self.step_px)
+    def planes(self, index: int, identity: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``index``'s warp as ``x`` and ``y`` planes, (rows, cols)
+        float32 px each (with ``identity=False`` its displacement's)."""
+        return decode_planes(self.field[index], self.residual[index], (self.rows, self.cols),
+                             self.factor, self.step_px, identity=identity)
+
+    def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Frame ``index``'s warp at pixels ``(rows, cols)``, (n, 2) float32 px."""
+        x, y = self.planes(index)
+        return np.stack([x[rows, cols], y[rows, cols]], axis=-1)
 
     def frame(self, index: int, name: str) -> np.ndarray:
         """Frame ``index`` of rendering ``name``."""
@@ -239,10 +244,6 @@ class Renderings:
             if name not in done:
                 done[name] = self._render(index, name, done)
             return done[name]
-
-    def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """Frame ``index``'s warp at pixels ``(rows, cols)``, (n, 2) float32 px."""
-        return self.warp(index)[rows, cols]
 
     def sample(self, index: int, rows: np.ndarray, cols: np.ndarray,
                names=("texture", "image3d")) -> dict:
@@ -267,7 +268,7 @@ class Renderings:
         return out
 
     def _weights(self, index: int) -> dict:
-        resampler = MaskedResampler(self._sources()["mask"][index], self.warp(index))
+        resampler = MaskedResampler(self._sources()["mask"][index], self.planes(index))
         return {"_resampler": resampler, "mask": resampler.covered}
 
     def _render(self, index: int, name: str, done: dict) -> np.ndarray:
@@ -310,22 +311,25 @@ class ComposedRenderings(Renderings):
 
     def template(self) -> tuple[np.ndarray, np.ndarray]:
         """The decoded template warp's ``x`` and ``y`` planes, (rows, cols)
-        float32 px each (decoded once, contiguous for cv2)."""
+        float32 px each (decoded once)."""
         if self._template is None:
-            warp = decode_warp(self.field[0], self.residual[0], (self.rows, self.cols),
-                               self.factor, self.step_px)
-            self._template = (np.ascontiguousarray(warp[..., 0]),
-                              np.ascontiguousarray(warp[..., 1]))
+            self._template = super().planes(0)
         return self._template
 
-    def warp(self, index: int) -> np.ndarray:
-        return compose_displacement(self.frame_warps.displacement(index), self.template())
+    def planes(self, index: int, identity: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        x, y = compose_planes(self.frame_warps.planes(index, identity=False), self.template())
+        if not identity:
+            ix, iy = np.meshgrid(np.arange(self.cols, dtype=np.float32),
+                                 np.arange(self.rows, dtype=np.float32))
+            x, y = x - ix, y - iy
+        return x, y
 
     def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         # compose() at those pixels only: the Step-2 warp where the template sends them.
         x, y = self.template()
         points = (x[rows, cols].reshape(-1, 1), y[rows, cols].reshape(-1, 1))
-        return compose_displacement(self.frame_warps.displacement(index), points)[:, 0]
+        planes = compose_planes(self.frame_warps.planes(index, identity=False), points)
+        return np.stack([p[:, 0] for p in planes], axis=-1)
 
 
 _DTYPES = {"warp": np.float32, "texture": np.uint8, "image3d": np.float32, "mask": np.bool_}
