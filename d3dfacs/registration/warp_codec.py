@@ -222,10 +222,8 @@ def decode_planes(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[i
     for k in range(2):
         coarse = _upsample(np.asarray(nodes[..., k], np.float32) * step, (rows, cols), factor)
         plane = np.add(coarse, _identity_planes(rows, cols)[k]) if identity else np.array(coarse)
-        if residual is not None:  # mostly 0: add where it is not
-            codes = np.asarray(residual[k]).reshape(-1)
-            where = np.flatnonzero(codes)
-            plane.reshape(-1)[where] += codes[where] * step
+        if residual is not None:  # mostly 0, but a dense add beats finding the rest (3x)
+            plane += np.asarray(residual[k]) * step
         planes.append(plane)
     return planes[0], planes[1]
 
