@@ -17,7 +17,9 @@ What it does
    corpus, every step in process exactly as ``d3dfacs ingest RAW STORE
    --workers 1`` / ``d3dfacs run STORE STEP --serial``:
    ingest, rasterise, the five Step-2 methods (``d3dfacs.names``),
-   register_global, sample_meshes, procrustes, build_model (default method).
+   register_global, sample_meshes, procrustes, build_model (default method),
+   then Steps 3-6 again on aam_tps (the chain issue 15 states its target
+   for; that second chain is not counted in "whole store").
 3. Per step it records process CPU time (``resource.getrusage`` of self +
    children, user + system) around the step, and the bytes its arrays take
    in the store (the files under each catalogued ``array_path`` of that
@@ -61,6 +63,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 FULL_CORPUS_FRAMES = 47_000   # 519 sequences x ~90 frames
 TABLE2_SUBJECT_SEQUENCES = 8  # sequences per subject in the table2 preset
+SECOND_CHAIN_METHOD = "aam_tps"  # the chain issue 15 states its 0.6 core-s target for
 
 
 # ---------------------------------------------------------------------------
@@ -85,6 +88,18 @@ def _chain():
               (names.SAMPLE_MESHES, [names.SAMPLE_MESHES], [names.meshes_step(method)]),
               (names.PROCRUSTES, [names.PROCRUSTES], [names.procrustes_step(method)]),
               (names.BUILD_MODEL, [names.BUILD_MODEL], [names.model_step("default")])]
+    # The issue's chain: Steps 3-6 again on aam_tps (a second chain in the
+    # store, left out of "whole store").
+    other = SECOND_CHAIN_METHOD
+    param = ["--param", f"method={other}"]
+    chain += [(f"{names.REGISTER_GLOBAL} ({other})", [names.REGISTER_GLOBAL, *param],
+               [names.global_step(other)]),
+              (f"{names.SAMPLE_MESHES} ({other})", [names.SAMPLE_MESHES, *param],
+               [names.meshes_step(other)]),
+              (f"{names.PROCRUSTES} ({other})", [names.PROCRUSTES, *param],
+               [names.procrustes_step(other)]),
+              (f"{names.BUILD_MODEL} ({other})",
+               [names.BUILD_MODEL, *param, "--param", f"name={other}"], [names.model_step(other)])]
     return chain
 
 
@@ -159,9 +174,11 @@ def driver(args) -> int:
     _run_chain(Path(args.warm), work / "warm-store", timed=False)
     steps = _run_chain(Path(args.raw), store_dir, timed=True)
     store = d3dfacs.open_store(str(store_dir))
+    second = sum(s.get("stored_bytes", 0) for s in steps if s["step"].endswith(
+        f"({SECOND_CHAIN_METHOD})"))
     result = {"d3dfacs": str(Path(d3dfacs.__file__).parent),
               "frames": int(store.table("sequences")["n_frames"].sum()),
-              "store_bytes": _tree_bytes(store_dir), "steps": steps,
+              "store_bytes": _tree_bytes(store_dir) - second, "steps": steps,
               "peak": {"step": "aam_tps", **_peak_rss(store_dir, "aam_tps")}}
     assert "aam_tps" in names.STEP2_METHODS
     Path(args.out).write_text(json.dumps(result, indent=1))
@@ -233,13 +250,15 @@ def _table(new: dict, old: dict | None, raw_mb_frame: float) -> list[dict]:
                        core_s_per_frame_old=before["core_s"] / old["frames"],
                        mb_per_frame_old=before["stored_bytes"] / 1e6 / old["frames"])
         rows.append(row)
-    chain = [r for r in rows[1:] if r["step"] in _ONE_CHAIN]
-    total = {"step": "one full chain (ingest..build_model, default method)",
-             "core_s_per_frame_new": sum(r["core_s_per_frame_new"] for r in chain)}
-    if old:
-        total["core_s_per_frame_old"] = sum(r.get("core_s_per_frame_old") or 0 for r in chain)
-    rows.append(total)
-    rows.append({"step": "whole store", "mb_per_frame_new": new["store_bytes"] / 1e6 / frames,
+    for label, members in _ONE_CHAIN.items():
+        chain = [r for r in rows[1:] if r["step"] in members]
+        total = {"step": label,
+                 "core_s_per_frame_new": sum(r["core_s_per_frame_new"] for r in chain)}
+        if old:
+            total["core_s_per_frame_old"] = sum(r.get("core_s_per_frame_old") or 0 for r in chain)
+        rows.append(total)
+    rows.append({"step": "whole store (raw, rasterise, 5 methods, one chain)",
+                 "mb_per_frame_new": new["store_bytes"] / 1e6 / frames,
                  "mb_per_frame_old": old["store_bytes"] / 1e6 / old["frames"] if old else None})
     rows.append({"step": "peak RSS MB, run aam_tps --serial",
                  "peak_rss_mb_new": new["peak"]["peak_rss_mb"],
@@ -250,15 +269,20 @@ def _table(new: dict, old: dict | None, raw_mb_frame: float) -> list[dict]:
     return rows
 
 
-def _one_chain() -> set[str]:
-    """The steps of one full chain with the default method (names from this checkout)."""
+def _one_chain() -> dict[str, set[str]]:
+    """Label -> the steps of one full chain: with the default method, and
+    with aam_tps (names from this checkout)."""
     sys.path.insert(0, str(REPO))
     from d3dfacs import names
-    return {"ingest", names.RASTERISE, names.DEFAULT_METHOD, names.REGISTER_GLOBAL,
-            names.SAMPLE_MESHES, names.PROCRUSTES, names.BUILD_MODEL}
+    later = (names.REGISTER_GLOBAL, names.SAMPLE_MESHES, names.PROCRUSTES, names.BUILD_MODEL)
+    other = SECOND_CHAIN_METHOD
+    return {f"one full chain (ingest..build_model), {names.DEFAULT_METHOD}":
+            {"ingest", names.RASTERISE, names.DEFAULT_METHOD, *later},
+            f"one full chain (ingest..build_model), {other}":
+            {"ingest", names.RASTERISE, other, *(f"{s} ({other})" for s in later)}}
 
 
-_ONE_CHAIN: set[str] = set()
+_ONE_CHAIN: dict[str, set[str]] = {}
 _COLUMNS = ["step", "core_s_per_frame_new", "core_s_per_frame_old", "core_s_per_frame_ratio",
             "mb_per_frame_new", "mb_per_frame_old", "mb_per_frame_ratio",
             "peak_rss_mb_new", "peak_rss_mb_old", "peak_rss_mb_ratio", "ok_new", "ok_old"]
