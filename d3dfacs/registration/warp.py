@@ -390,8 +390,10 @@ def jacobian_determinant(warp: np.ndarray) -> np.ndarray:
     return d_dx[..., 0] * d_dy[..., 1] - d_dy[..., 0] * d_dx[..., 1]
 
 
-def fold_mask(warp: np.ndarray) -> np.ndarray:
+def fold_mask(warp) -> np.ndarray:
     """Pixels where the warp folds (Jacobian determinant <= 0).
+
+    ``warp``: ``(rows, cols, 2)``, or its ``(x, y)`` planes.
 
     Returns
     -------
@@ -400,11 +402,15 @@ def fold_mask(warp: np.ndarray) -> np.ndarray:
         same float64 arithmetic, without its six full-size temporaries:
         every registered frame is checked, 25 ms -> ~3 ms at 1024x1280).
     """
-    warp = check_warp(warp)
-    if warp.shape[0] < 2 or warp.shape[1] < 2:
-        return np.zeros(warp.shape[:2], bool)
+    if isinstance(warp, tuple):  # the (x, y) planes, as decode_planes makes them
+        x, y = (np.asarray(p, np.float32) for p in warp)
+    else:
+        warp = check_warp(warp)
+        x, y = warp[..., 0], warp[..., 1]
+    if x.shape[0] < 2 or x.shape[1] < 2:
+        return np.zeros(x.shape, bool)
     from ._folds import fold_mask_kernel
-    return fold_mask_kernel(np.ascontiguousarray(warp, np.float32))
+    return fold_mask_kernel(x, y)
 
 
 def count_folds(warp: np.ndarray, mask: np.ndarray | None = None) -> int:
@@ -412,7 +418,7 @@ def count_folds(warp: np.ndarray, mask: np.ndarray | None = None) -> int:
 
     Parameters
     ----------
-    warp : (rows, cols, 2) float
+    warp : (rows, cols, 2) float, or its ``(x, y)`` planes
     mask : (rows, cols) bool, optional
 
     Returns

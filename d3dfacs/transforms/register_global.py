@@ -26,11 +26,11 @@ from ..errors import ParameterError
 from ..names import DEFAULT_METHOD, DONE, STEP2_METHODS as METHODS, global_step
 from ..registration.dense_flow import refine_warp
 from ..registration.track import register_to_template
-from ..registration.warp import compose, count_folds
+from ..registration.warp import compose, compose_planes, count_folds
 from ._register import (CACHE_VIEWS, RASTERISE_STEP, field_outputs, load_sequence,
                         rendering_outputs, view_sources, write_resampled, write_warp_field)
 from .base import RAW_STEP, OutputSpec, Param, Transform, whole_array_chunks
-from .views import open_output
+from .views import displacement_planes, open_output
 
 
 
@@ -142,12 +142,16 @@ class RegisterGlobal(Transform):
                 inputs.array(RASTERISE_STEP, "mask")[own], template_warp)
         folds = np.zeros(n, np.int32)
 
-        def composed(i):  # one frame's global warp, its folds counted
-            warp = compose(frame_warps[i], template_warp)
-            folds[i] = count_folds(warp, mask=template_mask)
-            return warp
+        step2 = inputs.spec.input_prefixes[method]
+        template_planes = (np.ascontiguousarray(template_warp[..., 0]),
+                           np.ascontiguousarray(template_warp[..., 1]))
+
+        def composed(i):  # one frame's global warp as (x, y) planes, its folds counted
+            planes = compose_planes(displacement_planes(store, step2, i), template_planes)
+            folds[i] = count_folds(planes, mask=template_mask)
+            return planes
         if params["cache_views"]:
-            warps = np.stack([composed(i) for i in range(n)])
+            warps = np.stack([np.stack(composed(i), axis=-1) for i in range(n)])
             write_resampled(outputs, warps, *load_sequence(inputs), sources=view_sources(inputs),
                             cache=True)
             outputs.create("template_warp", template_warp.shape)[...] = template_warp
@@ -155,7 +159,7 @@ class RegisterGlobal(Transform):
         else:
             for i in range(n):  # counted, not stored: views.ComposedRenderings recomputes it
                 composed(i)
-            sources = {**view_sources(inputs), "frame_warps": inputs.spec.input_prefixes[method]}
+            sources = {**view_sources(inputs), "frame_warps": step2}
         write_warp_field(outputs, template_warp[None], sources, name="template_warp_field")
         outputs.create("neutral_index", (1,))[...] = inputs.array(method, "neutral_index")[...]
         outputs.create("folds", folds.shape)[...] = folds

@@ -115,6 +115,18 @@ def sample_frame(store, prefix: str, index: int, rows: np.ndarray, cols: np.ndar
     return renderings(store, prefix).sample(index, rows, cols, names)
 
 
+def displacement_planes(store, prefix: str, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame ``index``'s warp minus the identity as ``x``/``y`` planes, (rows,
+    cols) float32 px: decoded straight from a compact warp, or from a stored one."""
+    prefix = prefix.rstrip("/")
+    if "warp" in view_names(store, prefix):
+        return renderings(store, prefix).planes(index, identity=False)
+    warp = np.asarray(store.open_array(f"{prefix}/warp")[index], np.float32)
+    rows, cols = warp.shape[:2]
+    return (warp[..., 0] - np.arange(cols, dtype=np.float32)[None, :],
+            warp[..., 1] - np.arange(rows, dtype=np.float32)[:, None])
+
+
 def open_path(store, path: str):
     """:func:`open_output` of an array path ``<prefix>/<name>``."""
     prefix, _, name = str(path).rstrip("/").rpartition("/")
