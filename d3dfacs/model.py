@@ -1010,9 +1010,12 @@ def uv_texture_samples(textures: np.ndarray, masks: np.ndarray, region: np.ndarr
         raise ParameterError(f"texture region {region.shape} does not match the size {size}")
     out = np.zeros((len(textures),) + size + (3,), np.float32)
     for i, (texture, mask) in enumerate(zip(textures, masks)):
-        weight = cv2.resize(mask.astype(np.float32), size[::-1], interpolation=cv2.INTER_AREA)
-        summed = cv2.resize(texture.astype(np.float32) * mask[..., None], size[::-1],
-                            interpolation=cv2.INTER_AREA)
+        coverage = np.asarray(mask, bool).view(np.uint8)
+        weight = cv2.resize(coverage.astype(np.float32), size[::-1], interpolation=cv2.INTER_AREA)
+        # Zeroing by a masked copy (uint8) = multiplying by the 0/1 coverage, in one pass.
+        texture = np.ascontiguousarray(texture)
+        zeroed = cv2.bitwise_and(texture, texture, mask=coverage).reshape(texture.shape)
+        summed = cv2.resize(zeroed.astype(np.float32), size[::-1], interpolation=cv2.INTER_AREA)
         covered = weight > 1e-3
         if not covered.any():
             raise ParameterError(f"texture sample {i} has no covered pixel")

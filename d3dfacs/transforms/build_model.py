@@ -25,7 +25,7 @@ from ..errors import ParameterError
 from ..model import (build_model, learn_au_displacements, load_model, save_model,
                      texture_region, texture_size, uv_texture_samples)
 from ..pca import concatenated_blocks
-from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param, frame_blocks,
+from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
                    whole_array_chunks)
 from ..names import (DEFAULT_METHOD, DEFAULT_MODEL, DONE, MODEL_PREFIX,
                      STEP2_METHODS as METHODS, global_step, model_step, procrustes_step)
@@ -63,12 +63,10 @@ class _UVSamples:
         handle, path = tempfile.mkstemp(suffix=".npy", dir=self.scratch.name)
         os.close(handle)
         cache = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=self.shape)
-        for block in frame_blocks(self.shape[0]):
-            # Frame by frame, texture then mask: a rendered view computes both at once.
-            pairs = [(self.texture[i], self.mask[i]) for i in range(block.start, block.stop)]
-            cache[block] = np.rint(uv_texture_samples(
-                np.stack([t for t, _ in pairs]), np.stack([m for _, m in pairs]), self.region,
-                self.rows))
+        for i in range(self.shape[0]):
+            # Texture then mask of one frame: a rendered view computes both at once.
+            cache[i] = np.rint(uv_texture_samples(self.texture[i][None], self.mask[i][None],
+                                                  self.region, self.rows)[0])
         self._cache = cache
 
     def __getitem__(self, frames: slice) -> np.ndarray:
