@@ -58,6 +58,15 @@ def _identity(rows: int, cols: int) -> np.ndarray:
     return grid
 
 
+@lru_cache(maxsize=4)
+def identity_planes(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`identity_warp`'s ``x`` and ``y`` planes, (rows, cols) float32
+    each: read-only broadcasts, shared by every caller of this shape."""
+    x = np.broadcast_to(np.arange(cols, dtype=np.float32)[None, :], (rows, cols))
+    y = np.broadcast_to(np.arange(rows, dtype=np.float32)[:, None], (rows, cols))
+    return x, y
+
+
 def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linear",
              border: str = "constant", fill: float = 0.0) -> np.ndarray:
     """Resample ``image`` (frame ``a``) into the pixel grid of ``warp`` (frame ``b``).

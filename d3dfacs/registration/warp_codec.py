@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from ..errors import ParameterError
+from .warp import identity_planes
 
 #: Node spacing, px (odd: ``cv2.resize`` then puts the nodes on pixel centres).
 DEFAULT_FACTOR = 9
@@ -221,18 +222,11 @@ def decode_planes(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[i
     planes = []
     for k in range(2):
         coarse = _upsample(np.asarray(nodes[..., k], np.float32) * step, (rows, cols), factor)
-        plane = np.add(coarse, _identity_planes(rows, cols)[k]) if identity else np.array(coarse)
+        plane = np.add(coarse, identity_planes(rows, cols)[k]) if identity else np.array(coarse)
         if residual is not None:  # mostly 0, but a dense add beats finding the rest (3x)
             plane += np.asarray(residual[k]) * step
         planes.append(plane)
     return planes[0], planes[1]
-
-
-@lru_cache(maxsize=4)
-def _identity_planes(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
-    x = np.broadcast_to(np.arange(cols, dtype=np.float32)[None, :], (rows, cols))
-    y = np.broadcast_to(np.arange(rows, dtype=np.float32)[:, None], (rows, cols))
-    return x, y  # read-only broadcasts: shared by every decode of this shape
 
 
 def error_bound_px(tolerance_px: float = DEFAULT_TOLERANCE_PX,

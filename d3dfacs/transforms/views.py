@@ -30,7 +30,7 @@ import threading
 import numpy as np
 
 from ..errors import StoreError
-from ..registration.warp import MaskedResampler, compose_planes
+from ..registration.warp import MaskedResampler, compose_planes, identity_planes
 from ..registration.warp_codec import decode_planes, decode_warp
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
@@ -122,9 +122,8 @@ def displacement_planes(store, prefix: str, index: int) -> tuple[np.ndarray, np.
     if "warp" in view_names(store, prefix):
         return renderings(store, prefix).planes(index, identity=False)
     warp = np.asarray(store.open_array(f"{prefix}/warp")[index], np.float32)
-    rows, cols = warp.shape[:2]
-    return (warp[..., 0] - np.arange(cols, dtype=np.float32)[None, :],
-            warp[..., 1] - np.arange(rows, dtype=np.float32)[:, None])
+    ix, iy = identity_planes(*warp.shape[:2])
+    return warp[..., 0] - ix, warp[..., 1] - iy
 
 
 def open_path(store, path: str):
@@ -331,8 +330,7 @@ class ComposedRenderings(Renderings):
     def planes(self, index: int, identity: bool = True) -> tuple[np.ndarray, np.ndarray]:
         x, y = compose_planes(self.frame_warps.planes(index, identity=False), self.template())
         if not identity:
-            ix, iy = np.meshgrid(np.arange(self.cols, dtype=np.float32),
-                                 np.arange(self.rows, dtype=np.float32))
+            ix, iy = identity_planes(self.rows, self.cols)
             x, y = x - ix, y - iy
         return x, y
 
