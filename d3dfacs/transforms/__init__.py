@@ -38,10 +38,30 @@ def available() -> list[str]:
 
 def get_transform(name: str) -> Transform:
     """The registered transform called ``name``."""
+    transform = _own_module_transform(name)
+    if transform is not None:
+        return transform
     try:
         return _registry()[name]
     except KeyError:
         raise ParameterError(f"no transform {name!r}; available: {available()}") from None
+
+
+def _own_module_transform(name: str) -> Transform | None:
+    """The transform ``name`` if its module has its name (each step's does),
+    found without importing every step: the registration steps import SciPy's
+    optimiser and OpenCV's flow, about 0.5 s of a ``run rasterise`` start
+    (issue 15). None if there is no such module, or it defines another step."""
+    if not name.isidentifier() or name.startswith("_") or name in _FRAMEWORK_MODULES:
+        return None
+    try:
+        module = importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as missing:
+        if missing.name != f"{__name__}.{name}":
+            raise  # the step exists but a module it imports does not
+        return None
+    transform = getattr(module, "TRANSFORM", None)
+    return transform if isinstance(transform, Transform) and transform.name == name else None
 
 
 __all__ = ["RAW_STEP", "OutputSpec", "Param", "Transform", "RunReport", "available",

@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..errors import D3dfacsError, ParameterError
+from ..errors import D3dfacsError, ParameterError, StoreError
 from ..image3d import fixed_point_view
 from ..names import (BLOCKED, DONE, FAILED, PROCRUSTES, RASTERISE, REGISTER_GLOBAL,
                      SAMPLE_MESHES, STEP2_METHODS)
@@ -37,7 +37,6 @@ from ..store.codecs import with_checksum
 from ..units import cf_attrs
 from .base import (AGGREGATE_ID, RAW_STEP, AggregateTransform, Transform, fingerprint,
                    one_frame_chunks, whole_array_chunks)
-from .views import open_output
 
 
 @dataclass(frozen=True)
@@ -99,6 +98,17 @@ class RunReport:
                 + (f"; ran {self.executor}" if self.executor else ""))
 
 
+def _open_input(store, prefix: str, name: str):
+    """:func:`.views.open_output`, with a stored array opened before the views
+    module is imported: that imports the registration package (SciPy's
+    optimiser among it), about 0.5 s of a ``run rasterise`` start (issue 15)."""
+    try:
+        return store.open_array(f"{prefix.rstrip('/')}/{name}")
+    except StoreError:
+        from .views import open_output
+        return open_output(store, prefix, name)
+
+
 class SequenceInputs:
     """Read access, inside a task, to one sequence's inputs."""
 
@@ -115,14 +125,14 @@ class SequenceInputs:
             prefix = self.spec.input_prefixes[step]
         except KeyError:
             raise D3dfacsError(f"{self.spec.transform} did not declare input {step!r}") from None
-        return open_output(self._store, prefix, name)
+        return _open_input(self._store, prefix, name)
 
     def has(self, step: str, name: str) -> bool:
         prefix = self.spec.input_prefixes.get(step)
         if prefix is None:
             return False
         try:
-            open_output(self._store, prefix, name)
+            _open_input(self._store, prefix, name)
         except Exception:
             return False
         return True
