@@ -1,16 +1,20 @@
 """Cold start: a user's first tiny job after installing d3dfacs (issue 15).
 
 For this checkout (and ``--baseline-ref REF``, checked out with ``git
-worktree add``), makes a fresh venv, ``pip install -e`` into it, points the
-kernel cache at an empty folder (``XDG_CACHE_HOME``), and times, twice,
+worktree add``), makes a fresh venv and follows the README's setup step:
+``pip install -e`` into it, then ``d3dfacs compile`` (timed on its own: it
+is part of the install). With the kernel cache pointed at an empty folder
+(``XDG_CACHE_HOME``) it then times, twice,
 
     d3dfacs synth OUT/raw --preset tiny
     d3dfacs ingest OUT/raw OUT/store
     d3dfacs run OUT/store rasterise
 
-printing wall and CPU seconds (children's rusage) of the first run (numba
-compiles) and the second (kernels cached). The baseline user would do the
-same with the previous version, so the ratio is taken in the same run.
+printing wall and CPU seconds (children's rusage) of the first run and the
+second (kernels cached), and per command. The same job is also timed with
+another empty cache and no ``d3dfacs compile`` (the first run compiles), the
+figure of a user who skips the setup step. A ref without the command (the
+baseline) gets only that row. The ratios are taken in the same run.
 
 Run::
 
@@ -42,28 +46,54 @@ def _install(source: Path, venv: Path) -> Path:
     return venv / "bin" / "d3dfacs"
 
 
-def _job(cli: Path, out: Path, env: dict) -> tuple[float, float]:
-    """Wall and CPU seconds of the three commands in a fresh OUT."""
+COMMANDS = ("synth", "ingest", "run")
+
+
+def _job(cli: Path, out: Path, env: dict) -> dict:
+    """Wall and CPU seconds of the three commands in a fresh OUT (and each's wall)."""
     shutil.rmtree(out, ignore_errors=True)
     commands = [["synth", str(out / "raw"), "--preset", "tiny"],
                 ["ingest", str(out / "raw"), str(out / "store")],
                 ["run", str(out / "store"), "rasterise"]]
+    row = {}
     wall, cpu = time.perf_counter(), _children_cpu()
     for command in commands:
+        started = time.perf_counter()
         subprocess.run([str(cli), *command, "--quiet"], check=True, env=env,
                        stdout=subprocess.DEVNULL)
-    return time.perf_counter() - wall, _children_cpu() - cpu
+        row[command[0]] = time.perf_counter() - started
+    row["wall"], row["cpu"] = time.perf_counter() - wall, _children_cpu() - cpu
+    return row
+
+
+def _compile(cli: Path, env: dict) -> float | None:
+    """Wall seconds of ``d3dfacs compile``, or None for a version without it."""
+    started = time.perf_counter()
+    done = subprocess.run([str(cli), "compile"], env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    return time.perf_counter() - started if done.returncode == 0 else None
+
+
+def _fresh_env(cache: Path) -> dict:
+    env = {**os.environ, "XDG_CACHE_HOME": str(cache)}
+    env.pop("NUMBA_CACHE_DIR", None)
+    env.pop("D3DFACS_NUMBA_CACHE_DIR", None)
+    return env
 
 
 def measure(source: Path, work: Path) -> dict:
+    """Rows ``setup as in the README`` (compile, then the job) and ``no compile``."""
     cli = _install(source, work / "venv")
-    env = {**os.environ, "XDG_CACHE_HOME": str(work / "cache")}
-    env.pop("NUMBA_CACHE_DIR", None)
-    env.pop("D3DFACS_NUMBA_CACHE_DIR", None)
-    first = _job(cli, work / "out", env)
-    second = _job(cli, work / "out", env)
-    return {"first_wall_s": first[0], "first_cpu_s": first[1],
-            "second_wall_s": second[0], "second_cpu_s": second[1]}
+    rows = {}
+    env = _fresh_env(work / "cache-setup")
+    compiled = _compile(cli, env)
+    if compiled is not None:
+        rows["README setup"] = {"compile": compiled, "first": _job(cli, work / "out", env),
+                                "second": _job(cli, work / "out", env)}
+    env = _fresh_env(work / "cache-bare")
+    rows["no compile step"] = {"compile": None, "first": _job(cli, work / "out", env),
+                               "second": _job(cli, work / "out", env)}
+    return rows
 
 
 def main(argv=None) -> int:
@@ -74,26 +104,39 @@ def main(argv=None) -> int:
     rows = {}
     with tempfile.TemporaryDirectory(prefix="d3dfacs-cold-") as tmp:
         tmp = Path(tmp)
-        rows["this checkout"] = measure(REPO, tmp / "new")
+        for kind, row in measure(REPO, tmp / "new").items():
+            rows[f"this checkout, {kind}"] = row
         if args.baseline_ref:
             tree = tmp / "baseline-src"
             subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q",
                             str(tree), args.baseline_ref], check=True)
             try:
-                rows[args.baseline_ref] = measure(tree, tmp / "old")
+                for kind, row in measure(tree, tmp / "old").items():
+                    rows[f"{args.baseline_ref}, {kind}"] = row
             finally:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
                                 str(tree)], check=False)
-    print("| install | first run wall s | first CPU s | second run wall s | second CPU s |")
-    print("|---|---|---|---|---|")
-    for name, r in rows.items():
-        print(f"| {name} | {r['first_wall_s']:.1f} | {r['first_cpu_s']:.1f} | "
-              f"{r['second_wall_s']:.1f} | {r['second_cpu_s']:.1f} |")
-    if len(rows) == 2:
-        new, old = rows.values()
-        print(f"first run wall new/old {new['first_wall_s'] / old['first_wall_s']:.2f}, "
-              f"second {new['second_wall_s'] / old['second_wall_s']:.2f}")
+    _print(rows, args.baseline_ref)
     return 0
+
+
+def _print(rows: dict, baseline: str | None) -> None:
+    print("| install | compile wall s | first run wall s (synth / ingest / run) | first CPU s "
+          "| second run wall s (synth / ingest / run) | second CPU s |")
+    print("|---|---|---|---|---|---|")
+    for name, r in rows.items():
+        parts = [f"{r[k]['wall']:.1f} ({' / '.join(f'{r[k][c]:.1f}' for c in COMMANDS)})"
+                 for k in ("first", "second")]
+        compiled = "-" if r["compile"] is None else f"{r['compile']:.1f}"
+        print(f"| {name} | {compiled} | {parts[0]} | {r['first']['cpu']:.1f} | {parts[1]} | "
+              f"{r['second']['cpu']:.1f} |")
+    old = rows.get(f"{baseline}, no compile step")
+    for kind in ("README setup", "no compile step"):
+        new = rows.get(f"this checkout, {kind}")
+        if old and new:
+            print(f"{kind}: first run wall new/old "
+                  f"{new['first']['wall'] / old['first']['wall']:.2f}, second "
+                  f"{new['second']['wall'] / old['second']['wall']:.2f}")
 
 
 if __name__ == "__main__":
