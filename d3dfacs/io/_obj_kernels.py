@@ -11,9 +11,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .obj import (_E_FEW_COORDS, _E_FEW_CORNERS, _E_INDEX_HIGH, _E_INDEX_LOW, _E_INDEX_TOKEN,
-                  _E_INDEX_ZERO, _E_INTERNAL, _E_MIXED_FILE, _E_MIXED_LINE, _E_NUMBER,
-                  _E_STATEMENT)
+from .obj import (_E_CORNER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INTERNAL, _E_MIXED_FILE,
+                  _E_MIXED_LINE, _E_NUMBER, _E_STATEMENT)
 
 # Exact powers of ten: 10**22 is the largest that a float64 holds exactly.
 _POW10 = np.array([10.0 ** k for k in range(23)])
@@ -205,8 +204,8 @@ def _parse_index(data, i, n):
 
 
 # Explicit signatures on the error helpers: without them numba compiles one
-# copy per call site's literal arguments (23 of _fail, 6 of _resolve), about
-# 4 of the reader's 11 s of first compile (issue 15, cold start).
+# copy per call site's literal arguments (23 of _fail, 6 of _resolve in
+# _obj_corner), about 4 of the reader's 11 s of first compile (issue 15).
 _BYTES = numba.types.Array(numba.uint8, 1, "C", readonly=True)
 _ERR = numba.int64[::1]
 _I8 = numba.int64
@@ -263,71 +262,6 @@ def _check_extra_numbers(data, j, n, count, kind, line, err):
         count += 1
         j = _skip_space(data, j, n)
     return j
-
-
-@numba.njit(_I8(_I8, _I8, _I8, _I8, _I8, _I8, numba.boolean, _BYTES, _ERR), cache=True)
-def _resolve(raw, seen, total, kind, line, start, overflow, data, err):
-    """A 1-based or negative (relative) OBJ index as a 0-based one, or -1."""
-    n = data.shape[0]
-    if overflow or raw > total:
-        _fail(err, _E_INDEX_HIGH, line, start, _token_end(data, start, n), kind, total, 0)
-        return -1
-    if raw == 0:
-        _fail(err, _E_INDEX_ZERO, line, start, _token_end(data, start, n), kind, total, 0)
-        return -1
-    if raw > 0:
-        return raw - 1
-    if seen + raw < 0:
-        _fail(err, _E_INDEX_LOW, line, start, _token_end(data, start, n), kind, seen, 0)
-        return -1
-    return seen + raw
-
-
-@numba.njit(numba.types.UniTuple(_I8, 5)(_BYTES, _I8, _I8, _I8, _I8, _I8, _I8, _I8, _I8, _I8,
-                                         _ERR), cache=True)
-def _parse_corner(data, j, n, line, nv, nvt, nvn, total_v, total_vt, total_vn, err):
-    """Parse one face corner ``v``, ``v/vt``, ``v/vt/vn`` or ``v//vn``.
-
-    Returns ``(v, vt, vn, form, j)``: 0-based indices (0 where absent), the
-    form (0-3) and the index past the corner, or ``j = -1`` on failure with
-    ``err`` filled. The parser inlines a fast copy of this and calls it only
-    to word an error (as a call per corner it would double the parse time).
-    """
-    start = j
-    raw_v, j, ok, over_v = _parse_index(data, j, n)
-    form = 0
-    raw_t = 0
-    raw_n = 0
-    over_t = False
-    over_n = False
-    if ok and j < n and data[j] == 47:  # '/'
-        j += 1
-        if j < n and data[j] == 47:
-            form = 3
-            raw_n, j, ok, over_n = _parse_index(data, j + 1, n)
-        else:
-            form = 1
-            raw_t, j, ok, over_t = _parse_index(data, j, n)
-            if ok and j < n and data[j] == 47:
-                form = 2
-                raw_n, j, ok, over_n = _parse_index(data, j + 1, n)
-    if not ok or not _ends_token(data, j, n):
-        _fail(err, _E_INDEX_TOKEN, line, start, _token_end(data, start, n), 0, 0, 0)
-        return 0, 0, 0, form, -1
-    cv = _resolve(raw_v, nv, total_v, 0, line, start, over_v, data, err)
-    if cv < 0:
-        return 0, 0, 0, form, -1
-    ct = 0
-    cn = 0
-    if form == 1 or form == 2:
-        ct = _resolve(raw_t, nvt, total_vt, 1, line, start, over_t, data, err)
-        if ct < 0:
-            return 0, 0, 0, form, -1
-    if form >= 2:
-        cn = _resolve(raw_n, nvn, total_vn, 2, line, start, over_n, data, err)
-        if cn < 0:
-            return 0, 0, 0, form, -1
-    return cv, ct, cn, form, j
 
 
 @numba.njit(cache=True)
@@ -432,8 +366,8 @@ def _parse(data, vertices, uvs, normals, faces_v, faces_vt, faces_vn, err, offse
                     else:
                         good = False
                 if not good:
-                    _parse_corner(data, start, n, line, nv, nvt, nvn,
-                                  total_v, total_vt, total_vn, err)
+                    # Worded by _obj_corner.word_corner_error, from what was seen so far
+                    _fail(err, _E_CORNER, line, start, start, nv, nvt, nvn)
                     return file_form
                 if form != line_form:
                     if line_form != -1:

@@ -152,7 +152,7 @@ _FORM_NAMES = ("v", "v/vt", "v/vt/vn", "v//vn")
 # Error codes returned by the parser (the Python side words them)
 (_E_NUMBER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INDEX_TOKEN, _E_INDEX_ZERO,
  _E_INDEX_HIGH, _E_INDEX_LOW, _E_MIXED_LINE, _E_MIXED_FILE, _E_STATEMENT,
- _E_INTERNAL) = range(1, 12)
+ _E_INTERNAL, _E_CORNER) = range(1, 13)  # _E_CORNER: one of the _E_INDEX_* (_obj_corner)
 
 _KIND_NAMES = ("v", "vt", "vn")
 _NEEDED = (3, 2, 3)
@@ -264,6 +264,9 @@ def read_obj(path_or_bytes, *, source: str | None = None) -> ObjMesh:
     err = np.zeros(8, dtype=np.int64)
     form = int(_parse(buffer, vertices, uvs, normals, faces[0], faces[1], faces[2],
                       err, offsets))
+    if err[0] == _E_CORNER:
+        from ._obj_corner import word_corner_error
+        word_corner_error(buffer, err, (nv, nvt, nvn))
     if err[0]:
         _raise_parse_error(err, data, label)
     if nv == 0:
