@@ -42,6 +42,14 @@ def test_read_obj_still_loads_its_kernels(tmp_path):
         "d3dfacs.io._obj_kernels": True}
 
 
+def test_synth_does_not_import_the_obj_reader_or_the_store(tmp_path):
+    code = ("from d3dfacs.cli import main\n"
+            f"assert main(['synth', {str(tmp_path / 'raw')!r}, '--n-subjects', '1', "
+            "'--max-sequences', '1', '--frames', '3', '--quiet']) == 0")
+    modules = ["d3dfacs.io._obj_kernels", "zarr", "d3dfacs.store"]
+    assert _imported(code, tmp_path / "kernels", modules) == {m: False for m in modules}
+
+
 def test_rasterise_step_does_not_import_the_registration_steps(tmp_path):
     code = "from d3dfacs.transforms import get_transform\nget_transform('rasterise')"
     modules = ["d3dfacs.registration", "d3dfacs.transforms.views", "d3dfacs.transforms.aam_tps",
