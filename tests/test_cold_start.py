@@ -16,14 +16,15 @@ import pytest
 from d3dfacs.transforms import _registry, available, get_transform
 
 
-def _python(code: str, cache, **env) -> str:
-    environ = {**os.environ, "D3DFACS_NUMBA_CACHE_DIR": str(cache), **env}
+def _python(code: str, cache) -> str:
+    environ = {**os.environ, "D3DFACS_NUMBA_CACHE_DIR": str(cache)}
     return subprocess.run([sys.executable, "-c", code], env=environ, check=True,
                           capture_output=True, text=True).stdout
 
 
 def _imported(code: str, cache, modules: list[str]) -> dict[str, bool]:
-    probe = f"{code}\nimport json, sys\nprint(json.dumps({{m: m in sys.modules for m in {modules!r}}}))"
+    probe = (f"{code}\nimport json, sys\n"
+             f"print(json.dumps({{m: m in sys.modules for m in {modules!r}}}))")
     return json.loads(_python(probe, cache).splitlines()[-1])
 
 
