@@ -152,6 +152,57 @@ def test_fold_mask_equals_the_determinant_sign_on_noisy_fields(shape):
     np.testing.assert_array_equal(fold_mask(warp), expected)
 
 
+def _brute_normalised(image, mask, warp):
+    """Per output pixel: the covered-weighted bilinear average, by loops."""
+    rows, cols = mask.shape
+    out = np.zeros(warp.shape[:2] + image.shape[2:])
+    weight = np.zeros(warp.shape[:2])
+    for (r, c), (x, y) in zip(np.ndindex(warp.shape[:2]), warp.reshape(-1, 2)):
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        for dy in (0, 1):
+            for dx in (0, 1):
+                xx, yy = x0 + dx, y0 + dy
+                if 0 <= xx < cols and 0 <= yy < rows and mask[yy, xx]:
+                    w = (x - x0 if dx else 1 - (x - x0)) * (y - y0 if dy else 1 - (y - y0))
+                    out[r, c] += w * image[yy, xx]
+                    weight[r, c] += w
+    covered = weight >= 0.5
+    out[covered] /= weight[covered][:, None]
+    out[~covered] = 0
+    return out, covered
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.float32])
+def test_masked_resampling_equals_the_brute_force_average(dtype):
+    """The integer fast path (plain remap where every neighbour is covered,
+    float only at edges), the float path and the point path against loops:
+    within cv2's 1/32-px position rounding times the image's slope, plus
+    rounding to the integer type."""
+    from d3dfacs.registration.warp import MaskedResampler
+    rng = np.random.default_rng(7)
+    rows, cols = 24, 30
+    y, x = np.mgrid[0:rows, 0:cols]
+    image = np.stack([40 + 3 * x + 2 * y, 200 - 4 * y, 90 + 2 * x], -1).astype(dtype)
+    mask = np.ones((rows, cols), bool)
+    mask[8:13, 10:16] = False                     # a hole
+    mask[:, -3:] = False                          # the scan's edge
+    warp = identity_warp((rows, cols)) + rng.uniform(-1.5, 1.5, (rows, cols, 2)).astype(np.float32)
+    expected, covered = _brute_normalised(image.astype(np.float64), mask, warp)
+    slope = 4.0                                   # grey levels per px, at most
+    for label, resampler, got_shape in (
+            ("image", MaskedResampler(mask, warp), None),
+            ("points", MaskedResampler(mask, warp.reshape(-1, 1, 2)), (rows, cols))):
+        values = resampler(image)
+        values = values.reshape(rows, cols, 3) if got_shape else values
+        hit = resampler.covered.reshape(rows, cols)
+        assert (hit == covered).mean() > 0.98, label
+        both = hit & covered
+        limit = slope * 2 / 64 + (0.5 if np.issubdtype(dtype, np.integer) else 0) + 1e-4
+        assert np.abs(values[both] - expected[both]).max() <= limit, label
+        assert not values[~hit].any(), label
+    assert covered.mean() < 0.95                  # the hole and edge were exercised
+
+
 def test_bad_warp_shape_raises():
     with pytest.raises(ParameterError):
         resample(np.zeros((4, 4)), np.zeros((4, 4, 3)))

@@ -228,6 +228,7 @@ class MaskedResampler:
             self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
             weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
         self.covered = weight >= min_weight
+        self._weight, self._inverse = weight, None
         self._covered_u8 = self.covered.view(np.uint8)
         # Bilinear weights are multiples of 1/1024 (1/32-px positions), so a
         # weight short of 1 by less than 1e-4 is float rounding of a full one.
@@ -252,6 +253,8 @@ class MaskedResampler:
             return np.stack([self(image[..., k]) for k in range(image.shape[2])], axis=-1)
         channels = 1 if image.ndim == 2 else image.shape[2]
         shape = self.covered.shape + image.shape[2:]
+        if image.dtype.kind == "f" and not self._points:
+            return self._normalised(image, shape, channels)
         if self._points:
             out = np.zeros(shape, image.dtype)
         else:
@@ -265,6 +268,20 @@ class MaskedResampler:
         if self._points:
             return out
         return cv2.bitwise_and(out, out, mask=self._covered_u8).reshape(out.shape)
+
+    def _normalised(self, image: np.ndarray, shape, channels: int) -> np.ndarray:
+        """A float image: every pixel's remapped covered sum times ``1 / W``
+        (0 where not covered), as the transforms computed it before the
+        integer fast path (so the float results, and what the registrations
+        derive from them, are unchanged)."""
+        if self._inverse is None:
+            self._inverse = np.zeros_like(self._weight)
+            np.divide(1.0, self._weight, out=self._inverse, where=self.covered)
+        zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
+        summed = self._remap(zeroed.astype(np.float32, copy=False)).reshape(shape)
+        inverse = self._inverse if channels == 1 else cv2.merge([self._inverse] * channels)
+        values = cv2.multiply(summed, inverse.reshape(shape).astype(summed.dtype, copy=False))
+        return values.reshape(shape).astype(image.dtype, copy=False)
 
     def _gather(self, image: np.ndarray, where: np.ndarray) -> np.ndarray:
         """``sum_k w_k c_k v_k`` at output pixels ``where`` (flat indices),
