@@ -222,8 +222,8 @@ class MaskedResampler:
         # neighbours, nothing done at the source's size.
         self._points = self.x.size * 8 <= self.coverage.size
         if self._points:
-            weight = self._gather(np.ones(self.coverage.shape + (1,), np.float32),
-                                  np.arange(self.x.size))[:, 0].reshape(self.x.shape)
+            indices, weights = self._neighbours(np.arange(self.x.size))
+            weight = weights.sum(axis=0).reshape(self.x.shape)
         else:
             self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
             weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
@@ -235,6 +235,9 @@ class MaskedResampler:
         edge = self.covered if self._points else self.covered & (weight < 1.0 - 1e-4)
         self._edge = np.flatnonzero(edge)
         self._edge_inverse = (1.0 / weight.reshape(-1)[self._edge]).astype(np.float32)
+        # The edge pixels' neighbours, found once for every image.
+        self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
+            if self._points else None
 
     def _remap(self, image: np.ndarray, maps=None) -> np.ndarray:
         maps = maps or (self._maps if image.dtype.kind in "iu" else (self.x, self.y))
@@ -262,7 +265,7 @@ class MaskedResampler:
             zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
             out = self._remap(zeroed).reshape(shape)
         if len(self._edge):
-            edges = self._gather(image.reshape(image.shape[:2] + (channels,)), self._edge)
+            edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
             edges *= self._edge_inverse[:, None]
             out.reshape(-1, channels)[self._edge] = _cast_like(edges, image.dtype)
         if self._points:
@@ -283,22 +286,35 @@ class MaskedResampler:
         values = cv2.multiply(summed, inverse.reshape(shape).astype(summed.dtype, copy=False))
         return values.reshape(shape).astype(image.dtype, copy=False)
 
-    def _gather(self, image: np.ndarray, where: np.ndarray) -> np.ndarray:
-        """``sum_k w_k c_k v_k`` at output pixels ``where`` (flat indices),
-        ``(len(where), channels)`` float32, from the four neighbours."""
+    def _neighbours(self, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The four bilinear neighbours of output pixels ``where`` (flat
+        indices): their flat source indices and weights ``w_k c_k`` (0 off
+        the image or uncovered), each ``(4, len(where))``."""
         x, y = self.x.reshape(-1)[where], self.y.reshape(-1)[where]
         x0, y0 = np.floor(x), np.floor(y)
         fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
         x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
-        rows, cols = image.shape[:2]
-        total = np.zeros((len(x), image.shape[2]), np.float32)
-        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
-                          (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        rows, cols = self.coverage.shape
+        indices = np.empty((4, len(x)), np.intp)
+        weights = np.empty((4, len(x)), np.float32)
+        for k, (dx, dy, w) in enumerate(((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                                         (0, 1, (1 - fx) * fy), (1, 1, fx * fy))):
             xs, ys = x0 + dx, y0 + dy
             inside = (xs >= 0) & (xs < cols) & (ys >= 0) & (ys < rows)
-            xs, ys = xs[inside], ys[inside]
-            weight = w[inside] * self.coverage[ys, xs]
-            total[inside] += weight[:, None] * image[ys, xs]
+            indices[k] = np.clip(ys, 0, rows - 1) * cols + np.clip(xs, 0, cols - 1)
+            weights[k] = np.where(inside, w * self.coverage.reshape(-1)[indices[k]], 0)
+        return indices, weights
+
+    def _gather(self, image: np.ndarray) -> np.ndarray:
+        """``sum_k w_k c_k v_k`` at the edge pixels, ``(n_edge, channels)``
+        float32, from their four neighbours."""
+        if self._edge_neighbours is None:
+            self._edge_neighbours = self._neighbours(self._edge)
+        indices, weights = self._edge_neighbours
+        flat = image.reshape(-1, image.shape[2])
+        total = weights[0][:, None] * flat[indices[0]]
+        for k in range(1, 4):
+            total += weights[k][:, None] * flat[indices[k]]
         return total
 
 
