@@ -100,8 +100,8 @@ def template_warp(store, prefix: str) -> np.ndarray:
 def sample_frame(store, prefix: str, index: int, rows: np.ndarray, cols: np.ndarray,
                  names=("texture", "image3d")) -> dict:
     """Frame ``index`` of an output's renderings at pixels ``(rows, cols)``:
-    ``frame[rows, cols]`` of the stored arrays, or of the views computed at
-    those points only (:meth:`Renderings.sample`, the same values).
+    ``frame[rows, cols]`` of the stored arrays, or the views computed at
+    those points only (:meth:`Renderings.sample`).
 
     Returns
     -------
@@ -260,10 +260,11 @@ class Renderings:
                names=("texture", "image3d")) -> dict:
         """The renderings of frame ``index`` at pixels ``(rows, cols)`` only.
 
-        The same computation as the full-resolution frame's (each output
-        pixel of a resampling depends only on its own warp position), so
-        equal to ``frame(index, name)[rows, cols]``, at the cost of the
-        points rather than the image.
+        The same average as the full-resolution frame's (each output pixel
+        of a resampling depends only on its own warp position), at the cost
+        of the points rather than the image: ``frame(index, name)[rows,
+        cols]`` but for the whole frame's cv2 rounding of positions to
+        1/32 px (tested).
 
         Returns
         -------
