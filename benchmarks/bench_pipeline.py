@@ -23,9 +23,9 @@ What it does
 3. Per step it records process CPU time (``resource.getrusage`` of self +
    children, user + system) around the step, and the bytes its arrays take
    in the store (the files under each catalogued ``array_path`` of that
-   step); then the whole store's bytes, and the peak RSS
-   (``ru_maxrss`` from ``os.wait4``) of ``d3dfacs run STORE aam_tps --serial
-   --force`` as a subprocess.
+   step); then the whole store's bytes, and the peak RSS (the child's own
+   ``VmHWM``; ``ru_maxrss`` would count the parent's pages shared until
+   exec) of ``d3dfacs run STORE aam_tps --serial --force`` as a subprocess.
 4. Prints per step core-s/frame and MB/frame for new and old and their
    ratio new/old, the raw files' MB/frame, the store's MB/frame; writes the
    same as CSV (``--csv``); ``--markdown`` also prints the README's
@@ -151,15 +151,28 @@ def _run_chain(raw: Path, store_dir: Path, timed: bool) -> list[dict]:
     return rows
 
 
+_PEAK_CHILD = """
+import sys
+from d3dfacs.cli import main
+rc = main(["run", sys.argv[1], sys.argv[2], "--serial", "--force", "--quiet"])
+# VmHWM: this process's own peak RSS. ru_maxrss would also count the
+# spawning parent's resident pages (shared with the child until exec).
+hwm = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:")).split()[1]
+print(f"VmHWM_kB {hwm}", file=sys.stderr)
+sys.exit(rc)
+"""
+
+
 def _peak_rss(store_dir: Path, step: str) -> dict:
-    """``d3dfacs run STORE step --serial --force`` as a subprocess: its
-    peak RSS (ru_maxrss, KB on Linux) and core-seconds."""
-    process = subprocess.Popen([sys.executable, "-m", "d3dfacs", "run", str(store_dir), step,
-                                "--serial", "--force", "--quiet"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    """``d3dfacs run STORE step --serial --force`` in a fresh interpreter:
+    its own peak RSS (``VmHWM``, Linux) and core-seconds."""
+    process = subprocess.Popen([sys.executable, "-c", _PEAK_CHILD, str(store_dir), step],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     _, status, usage = os.wait4(process.pid, 0)
     process.returncode = os.waitstatus_to_exitcode(status)
-    return {"rc": process.returncode, "peak_rss_mb": usage.ru_maxrss / 1024.0,
+    lines = [l for l in process.stderr.read().splitlines() if l.startswith("VmHWM_kB ")]
+    return {"rc": process.returncode,
+            "peak_rss_mb": int(lines[-1].split()[1]) / 1024.0 if lines else None,
             "core_s": usage.ru_utime + usage.ru_stime}
 
 
