@@ -409,8 +409,9 @@ def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT
 #: add_offset, in mm), which xarray's CF decoding and
 #: :class:`FixedPointArray` apply; ``schemas/image3d.md`` has the numbers.
 #: Level 1 with 1 MiB Blosc blocks, not level 3 with Blosc's automatic
-#: blocks (issue 15): on a paper-size store (2 x 6 frames, 1024x1280; benchmarks/bench_rasterise_step.py) level 3
-#: took 27 ms of CPU per frame to encode for 1.29 MB, level 1 with 1 MiB
+#: blocks (issue 15): on a paper-size store (2 x 6 frames, 1024x1280;
+#: benchmarks/bench_rasterise_step.py) level 3 took 27 ms of CPU per
+#: frame to encode for 1.29 MB, level 1 with 1 MiB
 #: blocks 10.5 ms for 1.26 MB (bigger blocks give zstd more context, which
 #: more than makes up for the lower level) and decodes in 7.7 ms, not 8.6.
 #: ``blocksize`` is a parameter of the specification's blosc codec.
