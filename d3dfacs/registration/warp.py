@@ -50,12 +50,15 @@ def identity_warp(shape: tuple[int, int]) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-@lru_cache(maxsize=4)
-def _identity(rows: int, cols: int) -> np.ndarray:
-    """:func:`identity_warp`, shared read-only (made once per shape)."""
-    grid = identity_warp((rows, cols))
-    grid.flags.writeable = False
-    return grid
+def warp_planes(warp, name: str = "warp") -> tuple[np.ndarray, np.ndarray]:
+    """A warp's ``x`` and ``y`` planes, each ``(rows, cols)`` float32 and
+    C-contiguous (what ``cv2.remap`` takes without a copy): split from a
+    ``(rows, cols, 2)`` warp, or a pair of planes taken as they are."""
+    if isinstance(warp, tuple):
+        x, y = warp
+        return np.ascontiguousarray(x, np.float32), np.ascontiguousarray(y, np.float32)
+    warp = check_warp(warp, name)
+    return np.ascontiguousarray(warp[..., 0]), np.ascontiguousarray(warp[..., 1])
 
 
 @lru_cache(maxsize=4)
@@ -208,15 +211,7 @@ class MaskedResampler:
     """
 
     def __init__(self, mask: np.ndarray, warp: np.ndarray, *, min_weight: float = 0.5):
-        if isinstance(warp, tuple):
-            self.x, self.y = (np.ascontiguousarray(p, np.float32) for p in warp)
-        else:
-            warp = check_warp(warp)
-            self.x = np.ascontiguousarray(warp[..., 0])
-            self.y = np.ascontiguousarray(warp[..., 1])
-        # Fixed-point maps (1/32 px) converted once serve the integer images:
-        # their remap takes ~40% less time than from float maps; a float32
-        # plane, the weight, is remapped faster from the float maps.
+        self.x, self.y = warp_planes(warp)
         self.coverage = np.asarray(mask, bool).astype(np.uint8)
         # A few points (Step 4's grid): every one averaged by gathering its four
         # neighbours, nothing done at the source's size.
@@ -225,13 +220,17 @@ class MaskedResampler:
             indices, weights = self._neighbours(np.arange(self.x.size))
             weight = weights.sum(axis=0).reshape(self.x.shape)
         else:
+            # Fixed-point maps (1/32 px) converted once serve the integer images:
+            # their remap takes ~40% less time than from float maps; a float32
+            # plane, the weight, is remapped faster from the float maps.
             self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
             weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
         self.covered = weight >= min_weight
         self._weight, self._inverse = weight, None
         self._covered_u8 = self.covered.view(np.uint8)
-        # Bilinear weights are multiples of 1/1024 (1/32-px positions), so a
-        # weight short of 1 by less than 1e-4 is float rounding of a full one.
+        # W short of 1 by less than 1e-4: float rounding of a full weight, or an
+        # uncovered neighbour whose weight the fixed-point (1/32 px) remap of
+        # the interior rounds to 0 anyway; plain bilinear is exact there.
         edge = self.covered if self._points else self.covered & (weight < 1.0 - 1e-4)
         self._edge = np.flatnonzero(edge)
         self._edge_inverse = (1.0 / weight.reshape(-1)[self._edge]).astype(np.float32)
@@ -336,8 +335,9 @@ def compose(warp_a_to_b: np.ndarray, warp_b_to_c: np.ndarray) -> np.ndarray:
         constant (replicated), so composing with the identity is exact and
         points just outside do not collapse to zero.
     """
-    warp_a_to_b = check_warp(warp_a_to_b, "warp_a_to_b")
-    return compose_displacement(warp_a_to_b - _identity(*warp_a_to_b.shape[:2]), warp_b_to_c)
+    x, y = warp_planes(warp_a_to_b, "warp_a_to_b")
+    ix, iy = identity_planes(*x.shape)
+    return np.stack(compose_planes((x - ix, y - iy), warp_b_to_c), axis=-1)
 
 
 def compose_displacement(displacement_a_to_b: np.ndarray, warp_b_to_c) -> np.ndarray:
@@ -365,11 +365,7 @@ def compose_planes(displacement_a_to_b: tuple[np.ndarray, np.ndarray], warp_b_to
     """:func:`compose_displacement` with the displacement as its ``x`` and
     ``y`` planes, returning the composed warp's planes (each ``(rows_c,
     cols_c)`` float32, C-contiguous: ready for another remap)."""
-    if isinstance(warp_b_to_c, tuple):
-        x, y = (np.ascontiguousarray(p, np.float32) for p in warp_b_to_c)
-    else:
-        warp_b_to_c = check_warp(warp_b_to_c, "warp_b_to_c")
-        x, y = np.ascontiguousarray(warp_b_to_c[..., 0]), np.ascontiguousarray(warp_b_to_c[..., 1])
+    x, y = warp_planes(warp_b_to_c, "warp_b_to_c")
     # Beyond b's edge the displacement is held (replicated), as compose() documents.
     return tuple(np.add(base, cv2.remap(np.ascontiguousarray(d), x, y,
                                          interpolation=cv2.INTER_LINEAR,
@@ -444,9 +440,9 @@ def fold_mask(warp) -> np.ndarray:
         same float64 arithmetic, without its six full-size temporaries:
         every registered frame is checked, 25 ms -> ~3 ms at 1024x1280).
     """
-    if isinstance(warp, tuple):  # the (x, y) planes, as decode_planes makes them
-        x, y = (np.asarray(p, np.float32) for p in warp)
-    else:
+    if isinstance(warp, tuple):
+        x, y = warp_planes(warp)
+    else:  # strided views: the kernel reads them in place, no copies
         warp = check_warp(warp)
         x, y = warp[..., 0], warp[..., 1]
     if x.shape[0] < 2 or x.shape[1] < 2:

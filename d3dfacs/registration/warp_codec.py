@@ -197,15 +197,6 @@ def decode_warp(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int
     return np.stack(decode_planes(nodes, residual, shape, factor, step_px), axis=-1)
 
 
-def decode_displacement(nodes: np.ndarray, residual: np.ndarray | None,
-                        shape: tuple[int, int], factor: int = DEFAULT_FACTOR,
-                        step_px: float = DEFAULT_STEP_PX) -> np.ndarray:
-    """:func:`decode_warp` minus the identity: ``(rows, cols, 2)`` float32 px
-    (made directly, not as ``(identity + d) - identity``)."""
-    return np.stack(decode_planes(nodes, residual, shape, factor, step_px, identity=False),
-                    axis=-1)
-
-
 def decode_planes(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int, int],
                   factor: int = DEFAULT_FACTOR, step_px: float = DEFAULT_STEP_PX, *,
                   identity: bool = True) -> tuple[np.ndarray, np.ndarray]:

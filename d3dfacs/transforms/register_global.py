@@ -26,7 +26,7 @@ from ..errors import ParameterError
 from ..names import DEFAULT_METHOD, DONE, STEP2_METHODS as METHODS, global_step
 from ..registration.dense_flow import refine_warp
 from ..registration.track import register_to_template
-from ..registration.warp import compose, compose_planes, count_folds
+from ..registration.warp import compose, compose_planes, count_folds, warp_planes
 from ._register import (CACHE_VIEWS, RASTERISE_STEP, field_outputs, load_sequence,
                         rendering_outputs, view_sources, write_resampled, write_warp_field)
 from .base import RAW_STEP, OutputSpec, Param, Transform, whole_array_chunks
@@ -141,24 +141,20 @@ class RegisterGlobal(Transform):
                 inputs, params, neutral, template, inputs.array(RAW_STEP, "texture")[own],
                 inputs.array(RASTERISE_STEP, "mask")[own], template_warp)
         folds = np.zeros(n, np.int32)
-
         step2 = inputs.spec.input_prefixes[method]
-        template_planes = (np.ascontiguousarray(template_warp[..., 0]),
-                           np.ascontiguousarray(template_warp[..., 1]))
-
-        def composed(i):  # one frame's global warp as (x, y) planes, its folds counted
-            planes = compose_planes(displacement_planes(store, step2, i), template_planes)
+        template_planes = warp_planes(template_warp)
+        kept = []  # the composed warps, only to store them with cache_views
+        for i, moved in enumerate(displacement_planes(store, step2, range(n))):
+            planes = compose_planes(moved, template_planes)
             folds[i] = count_folds(planes, mask=template_mask)
-            return planes
+            if params["cache_views"]:
+                kept.append(np.stack(planes, axis=-1))
         if params["cache_views"]:
-            warps = np.stack([np.stack(composed(i), axis=-1) for i in range(n)])
-            write_resampled(outputs, warps, *load_sequence(inputs), sources=view_sources(inputs),
-                            cache=True)
+            write_resampled(outputs, np.stack(kept), *load_sequence(inputs),
+                            sources=view_sources(inputs), cache=True)
             outputs.create("template_warp", template_warp.shape)[...] = template_warp
             sources = {}
-        else:
-            for i in range(n):  # counted, not stored: views.ComposedRenderings recomputes it
-                composed(i)
+        else:  # the frames' global warps: views.ComposedRenderings recomputes them
             sources = {**view_sources(inputs), "frame_warps": step2}
         write_warp_field(outputs, template_warp[None], sources, name="template_warp_field")
         outputs.create("neutral_index", (1,))[...] = inputs.array(method, "neutral_index")[...]

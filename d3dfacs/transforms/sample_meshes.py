@@ -4,7 +4,7 @@ The registered, global UV space is sampled on a regular grid. The grid's
 points are the template's pixels every ``step_px`` inside the template's
 neutral-frame coverage, eroded by ``margin_px``; this fixes one vertex set
 and one face set F for every frame of every sequence. Each frame is sampled
-at the grid's pixels only (:func:`~d3dfacs.transforms.views.sample_frame`:
+at the grid's pixels only (:func:`~d3dfacs.transforms.views.sample_frames`:
 the values the full registered frame has there, without rendering it). The
 per-frame fill rule: where a frame's registered surface does not cover a
 vertex (a hole or the edge of the scan), the vertex takes the 3D position
@@ -24,7 +24,7 @@ from .base import (OutputSpec, Param, Transform, frame_block_chunks, frame_block
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, global_step, meshes_step
 from .register_global import bind_template, template_input
-from .views import open_output, sample_frame
+from .views import open_output, sample_frames
 
 
 def grid_topology(template_mask: np.ndarray, step_px: int, margin_px: int):
@@ -124,12 +124,13 @@ class SampleMeshes(Transform):
         vertices = outputs.create("vertices_mm", (n, len(grid_px), 3))
         colours = outputs.create("colours", (n, len(grid_px), 3))
         filled = np.zeros((n, len(grid_px)), bool)
+        samples = sample_frames(store, prefix, range(n), gy, gx)
         for block in frame_blocks(n):
             frames = range(block.start, block.stop)
             block_vertices = np.empty((len(frames), len(grid_px), 3), vertices.dtype)
             block_colours = np.empty((len(frames), len(grid_px), 3), colours.dtype)
             for j, i in enumerate(frames):
-                sampled = sample_frame(store, prefix, i, gy, gx)
+                sampled = next(samples)
                 near = nearest_covered_vertices(grid_px, step_px, sampled["mask"], (rows, cols))
                 filled[i] = ~sampled["mask"]
                 block_vertices[j] = sampled["image3d"][near]

@@ -97,33 +97,49 @@ def template_warp(store, prefix: str) -> np.ndarray:
                        tuple(attrs["shape"]), int(attrs["factor"]), float(attrs["scale_factor"]))
 
 
-def sample_frame(store, prefix: str, index: int, rows: np.ndarray, cols: np.ndarray,
-                 names=("texture", "image3d")) -> dict:
-    """Frame ``index`` of an output's renderings at pixels ``(rows, cols)``:
-    ``frame[rows, cols]`` of the stored arrays, or the views computed at
-    those points only (:meth:`Renderings.sample`).
+def sample_frames(store, prefix: str, frames, rows: np.ndarray, cols: np.ndarray,
+                  names=("texture", "image3d")):
+    """Frames ``frames`` of an output's renderings at pixels ``(rows, cols)``,
+    one after another: ``frame[rows, cols]`` of the stored arrays, or the
+    views computed at those points only (:meth:`Renderings.sample`).
 
-    Returns
-    -------
+    Yields
+    ------
     dict
         ``mask`` (n,) bool and each of ``names``, (n, channels).
     """
     prefix = prefix.rstrip("/")
-    if not view_names(store, prefix):
-        return {name: np.asarray(open_output(store, prefix, name)[index])[rows, cols]
-                for name in ("mask",) + tuple(names)}
-    return renderings(store, prefix).sample(index, rows, cols, names)
+    stored = not view_names(store, prefix)  # decided once, not per frame
+    arrays = {name: open_output(store, prefix, name) for name in ("mask",) + tuple(names)} \
+        if stored else None
+    for index in frames:
+        if stored:
+            yield {name: np.asarray(array[index])[rows, cols] for name, array in arrays.items()}
+        else:
+            yield renderings(store, prefix).sample(index, rows, cols, names)
 
 
-def displacement_planes(store, prefix: str, index: int) -> tuple[np.ndarray, np.ndarray]:
-    """Frame ``index``'s warp minus the identity as ``x``/``y`` planes, (rows,
-    cols) float32 px: decoded straight from a compact warp, or from a stored one."""
+def sample_frame(store, prefix: str, index: int, rows: np.ndarray, cols: np.ndarray,
+                 names=("texture", "image3d")) -> dict:
+    """Frame ``index`` of :func:`sample_frames`."""
+    return next(sample_frames(store, prefix, [index], rows, cols, names))
+
+
+def displacement_planes(store, prefix: str, frames):
+    """Frames ``frames``' warps minus the identity, one after another, as
+    ``x``/``y`` planes, (rows, cols) float32 px: decoded straight from a
+    compact warp, or from a stored one."""
     prefix = prefix.rstrip("/")
     if "warp" in view_names(store, prefix):
-        return renderings(store, prefix).planes(index, identity=False)
-    warp = np.asarray(store.open_array(f"{prefix}/warp")[index], np.float32)
-    ix, iy = identity_planes(*warp.shape[:2])
-    return warp[..., 0] - ix, warp[..., 1] - iy
+        views = renderings(store, prefix)
+        for index in frames:
+            yield views.planes(index, identity=False)
+        return
+    warps = store.open_array(f"{prefix}/warp")
+    for index in frames:
+        warp = np.asarray(warps[index], np.float32)
+        ix, iy = identity_planes(*warp.shape[:2])
+        yield warp[..., 0] - ix, warp[..., 1] - iy
 
 
 def open_path(store, path: str):
@@ -214,6 +230,7 @@ class Renderings:
             raise StoreError(f"{store.url}: {prefix}/{name}: attributes lack {error}; "
                              "it cannot be decoded") from None
         self.n_frames = int(field.shape[0])
+        self.field_name = name
         self._source_arrays = None
         self._lock = threading.Lock()
         self._last: tuple[int, dict] | None = None
@@ -366,8 +383,8 @@ class RenderedArray:
         self.chunks = (1,) + self.shape[1:]
         self.path = f"{r.prefix}/{name}"
         self.dimension_names = _DIMS[name]
-        self.attrs = {"units": _UNITS[name], "view_of": f"{r.prefix}/{WARP_FIELD}",
-                      "comment": "computed on read from the warp_field and its sources"}
+        self.attrs = {"units": _UNITS[name], "view_of": f"{r.prefix}/{r.field_name}",
+                      "comment": f"computed on read from the {r.field_name} and its sources"}
 
     @property
     def nbytes(self) -> int:
