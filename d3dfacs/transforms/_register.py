@@ -139,13 +139,11 @@ def view_sources(inputs) -> dict:
             "mask": f"{rasterised}/mask"}
 
 
-def write_warp_field(outputs, warps, sources: dict, name: str = WARP_FIELD,
-                     shape: tuple[int, int, int] | None = None) -> None:
+def write_warp_field(outputs, warps, sources: dict, name: str = WARP_FIELD) -> None:
     """Write ``warps (frame, rows, cols, 2)`` px compactly (``name`` and its
     residual), with what decodes them and what the renderings are computed
-    from in the nodes' attributes. With ``shape`` (frames, rows, cols),
-    ``warps`` may be any iterable of frames (made one at a time)."""
-    n, rows, cols = shape or warps.shape[:3]
+    from in the nodes' attributes."""
+    n, rows, cols = warps.shape[:3]
     shape = (node_count(rows, DEFAULT_FACTOR), node_count(cols, DEFAULT_FACTOR), 2)
     fixed = {"scale_factor": DEFAULT_STEP_PX, "add_offset": 0.0}
     nodes = outputs.create(name, (n,) + shape, attributes={
