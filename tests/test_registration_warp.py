@@ -182,7 +182,10 @@ def test_masked_resampling_equals_the_brute_force_average(dtype):
     rng = np.random.default_rng(7)
     rows, cols = 24, 30
     y, x = np.mgrid[0:rows, 0:cols]
-    image = np.stack([40 + 3 * x + 2 * y, 200 - 4 * y, 90 + 2 * x], -1).astype(dtype)
+    image = np.stack([40 + 3 * x + 2 * y, 200 - 4 * y, 90 + 2 * x], -1)
+    # int16 across 0: its remap runs as offset uint16 (the sign bit flipped).
+    image = (image - (150 if dtype == np.int16 else 0)).astype(dtype)
+    assert dtype != np.int16 or (image.min() < 0 < image.max())
     mask = np.ones((rows, cols), bool)
     mask[8:13, 10:16] = False                     # a hole
     mask[:, -3:] = False                          # the scan's edge

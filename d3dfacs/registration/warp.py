@@ -192,8 +192,8 @@ class MaskedResampler:
 
     Where ``W = 1`` (every neighbour with weight is covered: all of a face
     but its edges) this is the plain bilinear sample, taken by one
-    ``cv2.remap`` in the image's own dtype: for uint8 and int16 2-3x faster
-    than in float32, and rounded to the nearest level as the float average
+    ``cv2.remap`` in the image's own dtype (int16 as offset uint16, the
+    same integers): for uint8 and int16 ~2x faster than in float32, and rounded to the nearest level as the float average
     would be (cv2's fixed-point weights: a result may differ by 1 level at
     a half-level tie). Only the edge pixels (``min_weight <= W < 1``,
     ~1% of a face) are averaged in float32 and divided by ``W``.
@@ -220,11 +220,7 @@ class MaskedResampler:
             indices, weights = self._neighbours(np.arange(self.x.size))
             weight = weights.sum(axis=0).reshape(self.x.shape)
         else:
-            # Fixed-point maps (1/32 px) converted once serve the integer images:
-            # their remap takes ~40% less time than from float maps; a float32
-            # plane, the weight, is remapped faster from the float maps.
-            self._maps = cv2.convertMaps(self.x, self.y, cv2.CV_16SC2)
-            weight = self._remap(self.coverage.astype(np.float32), (self.x, self.y))
+            weight = self._remap(self.coverage.astype(np.float32))
         self.covered = weight >= min_weight
         self._weight, self._inverse = weight, None
         self._covered_u8 = self.covered.view(np.uint8)
@@ -238,9 +234,17 @@ class MaskedResampler:
         self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
             if self._points else None
 
-    def _remap(self, image: np.ndarray, maps=None) -> np.ndarray:
-        maps = maps or (self._maps if image.dtype.kind in "iu" else (self.x, self.y))
-        return cv2.remap(image, *maps, interpolation=cv2.INTER_LINEAR,
+    def _remap(self, image: np.ndarray) -> np.ndarray:
+        # Float maps for every dtype: cv2 quantises them to 1/32 px for integer
+        # images itself, and its int16 and fixed-point-map paths are the slow
+        # ones (1024x1280x3 int16: 14 ms, as offset uint16 from float maps: 9).
+        if image.dtype == np.int16:  # flipping the sign bit: int16 + 32768 as uint16
+            flipped = cv2.remap(image.view(np.uint16) ^ np.uint16(0x8000), self.x, self.y,
+                                interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=(32768,) * 4)
+            flipped ^= np.uint16(0x8000)
+            return flipped.view(np.int16)
+        return cv2.remap(image, self.x, self.y, interpolation=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
@@ -260,9 +264,9 @@ class MaskedResampler:
         if self._points:
             out = np.zeros(shape, image.dtype)
         else:
-            # Zeroing the uncovered pixels by a masked copy = multiplying by the coverage.
-            zeroed = cv2.bitwise_and(image, image, mask=self.coverage).reshape(image.shape)
-            out = self._remap(zeroed).reshape(shape)
+            # Where W = 1 no uncovered neighbour has a weight (one below 1e-4
+            # is 0 at cv2's 1/32 px): no need to zero them first.
+            out = self._remap(image).reshape(shape)
         if len(self._edge):
             edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
             edges *= self._edge_inverse[:, None]

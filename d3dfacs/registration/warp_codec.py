@@ -8,8 +8,8 @@ as two int16 fixed-point arrays in steps of ``step_px`` (1/16 px):
     ``factor`` px (node ``(i, j)`` sits at pixel ``(x, y) = (j * factor,
     i * factor)``; the last at or beyond the last pixel), fitted by least
     squares over every pixel, ``N = (Br'Br)^-1 Br' D Bc (Bc'Bc)^-1``, where
-    ``B`` is the bilinear basis of ``cv2.resize`` on that grid (so decoding
-    the coarse part is one ``cv2.resize`` and a crop);
+    ``B`` is the linear-interpolation basis on that grid (:func:`basis`,
+    what the decoder's one-pass kernel evaluates);
 ``residual (2, rows, cols)``
     what the coarse part misses, only where it misses by more than
     ``tolerance_px``, rounded to ``step_px``; elsewhere 0. The fields the
@@ -30,13 +30,11 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-import cv2
 import numpy as np
 
 from ..errors import ParameterError
-from .warp import identity_planes
 
-#: Node spacing, px (odd: ``cv2.resize`` then puts the nodes on pixel centres).
+#: Node spacing, px (odd, as the first layout's ``cv2.resize`` decoding needed).
 DEFAULT_FACTOR = 9
 #: Fixed-point step of nodes and residual, px (int16: +-2047 px).
 DEFAULT_STEP_PX = 1.0 / 16.0
@@ -58,25 +56,22 @@ def _check_factor(factor: int) -> int:
     return int(factor)
 
 
-def _upsample(nodes: np.ndarray, shape: tuple[int, int], factor: int) -> np.ndarray:
-    """Bilinear ``cv2.resize`` by ``factor`` and the crop that puts node 0 on
-    pixel 0 (cv2 maps output x to input ``(x + 0.5) / factor - 0.5``)."""
-    rows, cols = shape
-    start = (factor - 1) // 2
-    grown = cv2.resize(nodes, (nodes.shape[1] * factor, nodes.shape[0] * factor),
-                       interpolation=cv2.INTER_LINEAR)
-    return grown[start:start + rows, start:start + cols]
-
-
 @lru_cache(maxsize=16)
 def basis(n: int, factor: int) -> np.ndarray:
     """``(n, m)`` float64: pixel ``p``'s weight on node ``j`` along one axis,
-    taken from ``cv2.resize`` itself (so it is exactly what decoding does)."""
+    the linear hat the decoder uses: with ``j0 = min(p // factor, m - 2)``,
+    ``1 - t`` on ``j0`` and ``t = p / factor - j0`` on ``j0 + 1``."""
     m = node_count(n, factor)
-    start = (factor - 1) // 2
-    grown = cv2.resize(np.eye(m, dtype=np.float32), (m * factor, m),
-                       interpolation=cv2.INTER_LINEAR)
-    return grown[:, start:start + n].T.astype(np.float64)
+    weights = np.zeros((n, m))
+    if m == 1:
+        weights[:, 0] = 1.0
+        return weights
+    p = np.arange(n)
+    j0 = np.minimum(p // factor, m - 2)
+    t = (p - j0 * factor) / factor
+    weights[p, j0] = 1.0 - t
+    weights[p, j0 + 1] += t
+    return weights
 
 
 @lru_cache(maxsize=16)
@@ -170,8 +165,10 @@ def encode_warp(warp: np.ndarray, factor: int = DEFAULT_FACTOR,
         np.clip(warp[..., k], -MARGIN_PX, n - 1 + MARGIN_PX, out=clamped[..., k])
     displacement = _identity_added(clamped, -1.0)
     nodes = _codes(fit_nodes(displacement, factor), step_px, "a node")
-    missed = displacement - _upsample(nodes.astype(np.float32) * np.float32(step_px),
-                                      (rows, cols), factor)
+    # The residual is what the decoder itself misses: encoding and decoding
+    # share one interpolation.
+    coarse = decode_planes(nodes, None, (rows, cols), factor, step_px, identity=False)
+    missed = displacement - np.stack(coarse, axis=-1)
     missed[np.abs(missed) <= tolerance_px] = 0.0
     return nodes, _codes(np.moveaxis(missed, -1, 0), step_px, "a residual")
 
@@ -209,15 +206,16 @@ def decode_planes(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[i
     if tuple(nodes.shape) != expected:
         raise ParameterError(f"decode_warp: nodes of shape {tuple(nodes.shape)} do not encode "
                              f"a {rows}x{cols} warp at factor {factor} (expected {expected})")
-    step = np.float32(step_px)
-    planes = []
-    for k in range(2):
-        coarse = _upsample(np.asarray(nodes[..., k], np.float32) * step, (rows, cols), factor)
-        plane = np.add(coarse, identity_planes(rows, cols)[k]) if identity else np.array(coarse)
-        if residual is not None:  # mostly 0, but a dense add beats finding the rest (3x)
-            plane += np.asarray(residual[k]) * step
-        planes.append(plane)
-    return planes[0], planes[1]
+    residual = np.zeros((2, 0, 0), np.int16) if residual is None else \
+        np.ascontiguousarray(residual, np.int16)
+    if residual.size and residual.shape != (2, rows, cols):
+        raise ParameterError(f"decode_warp: a residual of shape {residual.shape} for a "
+                             f"{rows}x{cols} warp (expected (2, {rows}, {cols}))")
+    from ._resample import decode_kernel
+    x, y = np.empty((rows, cols), np.float32), np.empty((rows, cols), np.float32)
+    decode_kernel(np.ascontiguousarray(nodes, np.int16), residual, float(step_px), factor,
+                  bool(identity), x, y)
+    return x, y
 
 
 def error_bound_px(tolerance_px: float = DEFAULT_TOLERANCE_PX,

@@ -61,9 +61,11 @@ CACHE_VIEWS = Param("cache_views", bool, False,
 def _field_kwargs(shape, params):
     from zarr.codecs import BloscCodec
     # Smooth or mostly-0 int16 planes: bit shuffle + zstd groups their high bits.
+    # Level 1 in 1 MiB blocks: a paper-size residual 0.06 MB, decoded in 2.2 ms
+    # (level 3 in blosc's default blocks: 0.08 MB, 4.7 ms), read by every view.
     return {"chunks": (1,) + tuple(shape[1:]),
-            "compressors": [BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle",
-                                       typesize=2)]}
+            "compressors": [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                       typesize=2, blocksize=1 << 20)]}
 
 
 def field_outputs(name: str = WARP_FIELD) -> tuple[OutputSpec, OutputSpec]:

@@ -308,11 +308,8 @@ class Renderings:
         if stored is None:
             return done["_resampler"](source[index])
         # A fixed-point 3D image: resample its int16 codes (the normalised
-        # average is linear) and decode once, in float32.
-        codes = done["_resampler"](stored[index])
-        scale, offset = (np.float32(source.attrs.get(k, d))
-                         for k, d in (("scale_factor", 1.0), ("add_offset", 0.0)))
-        return codes.astype(np.float32) * scale + offset
+        # average is linear) and decode once, as reading the source decodes.
+        return source.decode(done["_resampler"](stored[index]))
 
 
 class ComposedRenderings(Renderings):
