@@ -12,11 +12,15 @@ read) and with ``cache_views=true`` (also stores ``warp``, ``texture``,
 - core-seconds per frame of the run (user + system CPU of this process),
 - view read ms per frame: core-ms to read ``texture``, ``image3d`` and ``mask``
   of every frame through :func:`d3dfacs.transforms.views.open_output`
-  (computed), and the same reads of the stored arrays (cache); then the
-  same for ``texture`` alone (what the evaluation and the texture model read),
+  (computed), and the same reads of the stored arrays (cache), with the
+  ratio; then each view read alone per frame (``texture``: what the
+  evaluation and the texture model read; ``image3d``; ``mask``; ``warp``)
+  and the stored ``texture``,
 
-with the ratios cache / views, and the largest warp difference between the
-views and the exact warps (px).
+and the largest warp difference between the views and the exact warps (px).
+Last, the warp decode alone (one paper-size frame, ms): the one-pass kernel
+against the OpenCV decoding it replaced (``cv2.resize`` per component, then
+the identity and residual added).
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
         [--methods lk,lk_tps,aam_tps,aam_flow,aam_dense] [--difficulty paper]
@@ -123,8 +127,8 @@ def main(argv=None) -> None:
     _run(store, "rasterise", {})
     print(f"rasterise: {_bytes(url, _prefixes(store, 'rasterise')) / n_frames / 1e6:.2f} MB/frame")
     print(f"\n{'step':<18} {'MB/frame':>9} {'cache MB':>9} {'ratio':>6} {'core-s/fr':>9} "
-          f"{'cache':>6} {'read ms/fr':>10} {'cache ms':>9} {'ratio':>6} {'tex ms':>8} "
-          f"{'cache':>8} {'max warp err px':>15}")
+          f"{'cache':>6} {'3 views ms':>10} {'cache ms':>9} {'ratio':>6} {'texture':>8} "
+          f"{'image3d':>8} {'mask':>6} {'warp':>6} {'cached tex':>10} {'max warp err px':>15}")
     steps = [(m, m, {}) for m in args.methods.split(",")]
     steps.append(("register_global", "global_aam_dense", {"method": "aam_dense"}))
     for transform, step, params in steps:
@@ -135,13 +139,49 @@ def main(argv=None) -> None:
             prefixes = _prefixes(store, step)
             figures[cache] = (_bytes(url, prefixes) / n_frames / 1e6, seconds / n_frames,
                               _read_ms(store, prefixes, n_frames),
-                              _read_ms(store, prefixes, n_frames, ("texture",)))
+                              [_read_ms(store, prefixes, n_frames, (name,))
+                               for name in ("texture", "image3d", "mask", "warp")])
             if cache:
                 error = _warp_error(store, prefixes)
-        (mb, cs, ms, ts), (cmb, ccs, cms, cts) = figures[False], figures[True]
+        (mb, cs, ms, alone), (cmb, ccs, cms, cached) = figures[False], figures[True]
         print(f"{step:<18} {mb:9.3f} {cmb:9.2f} {cmb / mb:6.1f} {cs:9.3f} {ccs:6.3f} "
-              f"{ms:10.1f} {cms:9.1f} {ms / cms:6.2f} {ts:8.1f} {cts:8.1f} {error:15.4f}",
-              flush=True)
+              f"{ms:10.1f} {cms:9.1f} {ms / cms:6.2f} {alone[0]:8.1f} {alone[1]:8.1f} "
+              f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {error:15.4f}", flush=True)
+    _decode_ms(store, prefixes)
+
+
+def _decode_ms(store, prefixes) -> None:
+    """The one-pass decode against the OpenCV one it replaced, one frame."""
+    import cv2
+    from d3dfacs.registration.warp import identity_planes
+    from d3dfacs.registration.warp_codec import decode_planes
+    from d3dfacs.transforms.views import renderings
+    views = renderings(store, prefixes[0]).frame_warps  # a Step-2 output's compact warp
+    nodes, residual = np.asarray(views.field[0]), np.asarray(views.residual[0])
+    shape, factor, step = (views.rows, views.cols), views.factor, np.float32(views.step_px)
+
+    def opencv():
+        start, planes = (factor - 1) // 2, []
+        for k in range(2):
+            coarse = nodes[..., k].astype(np.float32) * step
+            grown = cv2.resize(coarse, (coarse.shape[1] * factor, coarse.shape[0] * factor),
+                               interpolation=cv2.INTER_LINEAR)[start:start + shape[0],
+                                                               start:start + shape[1]]
+            planes.append(grown + identity_planes(*shape)[k] + residual[k] * step)
+        return planes
+
+    kernel = lambda: decode_planes(nodes, residual, shape, factor, views.step_px)  # noqa: E731
+    times = {}
+    for name, decode in (("kernel", kernel), ("opencv", opencv)):
+        decode()
+        started = _cpu()
+        for _ in range(10):
+            decode()
+        times[name] = (_cpu() - started) * 100
+    difference = max(float(np.abs(a - b).max()) for a, b in zip(kernel(), opencv()))
+    print(f"\nwarp decode, one {shape[0]}x{shape[1]} frame: one-pass kernel "
+          f"{times['kernel']:.1f} ms, OpenCV {times['opencv']:.1f} ms "
+          f"({times['opencv'] / times['kernel']:.2f}x); largest difference {difference:.1e} px")
 
 
 if __name__ == "__main__":

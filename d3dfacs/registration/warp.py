@@ -224,6 +224,11 @@ class MaskedResampler:
         self.covered = weight >= min_weight
         self._weight, self._inverse = weight, None
         self._covered_u8 = self.covered.view(np.uint8)
+        # Integer images are remapped only over the covered pixels' bounding
+        # box (a face: ~2/3 of its UV map); all else is 0 anyway.
+        rows, cols = np.flatnonzero(self.covered.any(1)), np.flatnonzero(self.covered.any(0))
+        self._box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)) \
+            if len(rows) else None
         # W short of 1 by less than 1e-4: float rounding of a full weight, or an
         # uncovered neighbour whose weight the fixed-point (1/32 px) remap of
         # the interior rounds to 0 anyway; plain bilinear is exact there.
@@ -234,17 +239,19 @@ class MaskedResampler:
         self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
             if self._points else None
 
-    def _remap(self, image: np.ndarray) -> np.ndarray:
+    def _remap(self, image: np.ndarray, box=(slice(None), slice(None))) -> np.ndarray:
+        """``image`` sampled at the warp's positions over the output pixels ``box``."""
         # Float maps for every dtype: cv2 quantises them to 1/32 px for integer
         # images itself, and its int16 and fixed-point-map paths are the slow
         # ones (1024x1280x3 int16: 14 ms, as offset uint16 from float maps: 9).
+        x, y = self.x[box], self.y[box]
         if image.dtype == np.int16:  # flipping the sign bit: int16 + 32768 as uint16
-            flipped = cv2.remap(image.view(np.uint16) ^ np.uint16(0x8000), self.x, self.y,
+            flipped = cv2.remap(image.view(np.uint16) ^ np.uint16(0x8000), x, y,
                                 interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=(32768,) * 4)
             flipped ^= np.uint16(0x8000)
             return flipped.view(np.int16)
-        return cv2.remap(image, self.x, self.y, interpolation=cv2.INTER_LINEAR,
+        return cv2.remap(image, x, y, interpolation=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
@@ -261,19 +268,20 @@ class MaskedResampler:
         shape = self.covered.shape + image.shape[2:]
         if image.dtype.kind == "f" and not self._points:
             return self._normalised(image, shape, channels)
-        if self._points:
-            out = np.zeros(shape, image.dtype)
-        else:
+        out = np.zeros(shape, image.dtype)
+        if not self._points and self._box is not None:
             # Where W = 1 no uncovered neighbour has a weight (one below 1e-4
-            # is 0 at cv2's 1/32 px): no need to zero them first.
-            out = self._remap(image).reshape(shape)
+            # is 0 at cv2's 1/32 px): no need to zero them first; after, the
+            # uncovered pixels are zeroed by a masked copy.
+            inside = self._remap(image, self._box)
+            covered = np.ascontiguousarray(self._covered_u8[self._box])
+            out[self._box] = cv2.bitwise_and(inside, inside, mask=covered).reshape(
+                out[self._box].shape)
         if len(self._edge):
             edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
             edges *= self._edge_inverse[:, None]
             out.reshape(-1, channels)[self._edge] = _cast_like(edges, image.dtype)
-        if self._points:
-            return out
-        return cv2.bitwise_and(out, out, mask=self._covered_u8).reshape(out.shape)
+        return out
 
     def _normalised(self, image: np.ndarray, shape, channels: int) -> np.ndarray:
         """A float image: every pixel's remapped covered sum times ``1 / W``
