@@ -79,6 +79,10 @@ def codecs():
         "blosc-lz4-shuffle": BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
         "blosc-zstd-shuffle": BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
         "blosc-zstd1-bitshuffle": BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"),
+        "blosc-zstd1-bitshuffle-256k": BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                                  blocksize=1 << 18),
+        "blosc-zstd1-bitshuffle-1m": BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                                blocksize=1 << 20),
         "blosc-zstd-bitshuffle": BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle"),
     }
 

@@ -22,11 +22,12 @@ import zarr
 #: 1.19x/1.11x and blosc-lz4 1.00x/1.32x. Level 1, not 3 (issue 15): on
 #: paper-size synthetic frames level 3 cost 30.6 ms of CPU per texture frame
 #: for 1.73 MB, level 1 15.5 ms for 1.79 MB (+3.5%), a sixth of ingest's
-#: CPU; the stored values are the same (lossless either way). In 1 MiB
-#: blocks, not blosc's default (~256 KB for this size): a paper-size frame
-#: 1.75 MB (not 1.86), encoded in 7.4 ms (12.6) and decoded in 3.4 ms (6.8),
-#: which every view of a registration pays (``benchmarks/bench_views.py``).
-TEXTURE_CODEC = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle", "blocksize": 1 << 20}
+#: CPU; the stored values are the same (lossless either way). In 256 KiB
+#: blocks, not blosc's automatic (smaller) ones: about 5% smaller and read
+#: ~1.7x faster, which every view of a registration pays; 1 MiB blocks read
+#: no faster and need more memory per concurrent chunk write (rows
+#: ``blosc-zstd1-bitshuffle-256k``/``-1m`` of ``benchmarks/bench_ingest.py``).
+TEXTURE_CODEC = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle", "blocksize": 1 << 18}
 MESH_CODEC = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle"}
 TARGET_CHUNK_BYTES = 1 << 20
 CRC_BYTES = 4
