@@ -10,17 +10,20 @@ read) and with ``cache_views=true`` (also stores ``warp``, ``texture``,
 
 - MB per frame stored (the bytes of the step's prefixes / frames),
 - core-seconds per frame of the run (user + system CPU of this process),
-- view read ms per frame: core-ms to read ``texture``, ``image3d`` and ``mask``
-  of every frame through :func:`d3dfacs.transforms.views.open_output`
+- view read ms per frame (best of 3 passes): core-ms to read ``texture``,
+  ``image3d`` and ``mask`` of every frame through :func:`d3dfacs.transforms.views.open_output`
   (computed), and the same reads of the stored arrays (cache), with the
   ratio; then each view read alone per frame (``texture``: what the
   evaluation and the texture model read; ``image3d``; ``mask``; ``warp``)
   and the stored ``texture``,
 
 and the largest warp difference between the views and the exact warps (px).
-Last, the warp decode alone (one paper-size frame, ms): the one-pass kernel
+Last, the warp decode alone (one paper-size frame, best of 10, ms): the one-pass kernel
 against the OpenCV decoding it replaced (``cv2.resize`` per component, then
-the identity and residual added).
+the identity and residual added); and Step 1's 3D image codes stored
+interleaved with lz4 (the default), as planes with lz4, and as planes with
+bit-shuffled zstd (the previous default): size, read
+and read + resample per frame.
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
         [--methods lk,lk_tps,aam_tps,aam_flow,aam_dense] [--difficulty paper]
@@ -69,16 +72,23 @@ def _prefixes(store, step):
     return list(rows["array_path"])
 
 
-def _read_ms(store, prefixes, n_frames: int, names=("texture", "image3d", "mask")) -> float:
+def _read_ms(store, prefixes, n_frames: int, names=("texture", "image3d", "mask"),
+             passes: int = 3) -> float:
+    """Core-ms per frame to read ``names`` of every frame, opening included:
+    the best of ``passes`` passes (this machine's cores are shared, and a
+    neighbour's load only ever adds time: the timeit convention)."""
     from d3dfacs.transforms.views import open_output
-    store.__dict__.pop("_renderings", None)  # no frame left over from an earlier read
-    started = _cpu()
-    for prefix in prefixes:
-        arrays = [open_output(store, prefix, n) for n in names]
-        for i in range(arrays[0].shape[0]):
-            for array in arrays:
-                np.asarray(array[i])
-    return (_cpu() - started) * 1e3 / n_frames
+    best = np.inf
+    for _ in range(passes):
+        store.__dict__.pop("_renderings", None)  # no frame left over from an earlier read
+        started = _cpu()
+        for prefix in prefixes:
+            arrays = [open_output(store, prefix, n) for n in names]
+            for i in range(arrays[0].shape[0]):
+                for array in arrays:
+                    np.asarray(array[i])
+        best = min(best, (_cpu() - started) * 1e3 / n_frames)
+    return best
 
 
 def _warp_error(store, prefixes) -> float:
@@ -148,6 +158,45 @@ def main(argv=None) -> None:
               f"{ms:10.1f} {cms:9.1f} {ms / cms:6.2f} {alone[0]:8.1f} {alone[1]:8.1f} "
               f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {error:15.4f}", flush=True)
     _decode_ms(store, prefixes)
+    _image3d_layouts(store, prefixes)
+
+
+def _image3d_layouts(store, prefixes) -> None:
+    """Step 1's 3D image codes, one sequence's frames rewritten in the
+    interleaved (default) and planar encodings: MB per frame and the best of
+    3 passes' core-ms per frame to read the codes, and to read them and
+    resample them as a 3D image view does."""
+    import zarr
+    from d3dfacs.image3d import encoding_candidates
+    from d3dfacs.registration.warp import MaskedResampler
+    from d3dfacs.transforms.views import renderings
+    views = renderings(store, prefixes[0])
+    sources = views._sources()
+    codes = np.asarray(sources["image3d"].array[...])
+    masks = np.asarray(sources["mask"][...])
+    planes = [views.planes(i) for i in range(len(codes))]
+    print(f"\nStep 1's 3D image codes ({len(codes)} frames; read = the int16 codes, "
+          "+ resample = as a view)")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("int16-lz4", "int16-planar-lz4", "int16-planar-bitshuffle-zstd"):
+            kwargs = dict(encoding_candidates(codes.shape, 0.01)[name])
+            kwargs.pop("attributes", None)
+            array = zarr.create_array(f"{tmp}/{name}", shape=codes.shape, **kwargs)
+            array[...] = codes
+            size = sum(f.stat().st_size for f in Path(f"{tmp}/{name}").rglob("*")
+                       if f.is_file()) / len(codes) / 1e6
+            read = resampled = np.inf
+            for _ in range(3):
+                started = _cpu()
+                for i in range(len(codes)):
+                    array[i]
+                read = min(read, (_cpu() - started) * 1e3 / len(codes))
+                started = _cpu()
+                for i in range(len(codes)):
+                    MaskedResampler(masks[i], planes[i])(array[i])
+                resampled = min(resampled, (_cpu() - started) * 1e3 / len(codes))
+            print(f"  {name:30s} {size:5.2f} MB/frame  read {read:5.1f} ms  "
+                  f"read + resample {resampled:5.1f} ms")
 
 
 def _decode_ms(store, prefixes) -> None:
@@ -174,10 +223,12 @@ def _decode_ms(store, prefixes) -> None:
     times = {}
     for name, decode in (("kernel", kernel), ("opencv", opencv)):
         decode()
-        started = _cpu()
+        best = np.inf
         for _ in range(10):
+            started = _cpu()
             decode()
-        times[name] = (_cpu() - started) * 100
+            best = min(best, (_cpu() - started) * 1e3)
+        times[name] = best
     difference = max(float(np.abs(a - b).max()) for a, b in zip(kernel(), opencv()))
     print(f"\nwarp decode, one {shape[0]}x{shape[1]} frame: one-pass kernel "
           f"{times['kernel']:.1f} ms, OpenCV {times['opencv']:.1f} ms "

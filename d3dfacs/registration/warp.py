@@ -208,6 +208,13 @@ class MaskedResampler:
         cols_b)`` float32, C-contiguous) are used as they are.
     min_weight : float
         As :func:`resample_masked`.
+
+    Attributes
+    ----------
+    covered : (rows_b, cols_b) bool
+        ``W >= min_weight``.
+    box : (slice, slice) or None
+        The rows and columns of ``covered``'s bounding box (None: nothing covered).
     """
 
     def __init__(self, mask: np.ndarray, warp: np.ndarray, *, min_weight: float = 0.5):
@@ -227,7 +234,7 @@ class MaskedResampler:
         # Integer images are remapped only over the covered pixels' bounding
         # box (a face: ~2/3 of its UV map); all else is 0 anyway.
         rows, cols = np.flatnonzero(self.covered.any(1)), np.flatnonzero(self.covered.any(0))
-        self._box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)) \
+        self.box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)) \
             if len(rows) else None
         # W short of 1 by less than 1e-4: float rounding of a full weight, or an
         # uncovered neighbour whose weight the fixed-point (1/32 px) remap of
@@ -269,14 +276,14 @@ class MaskedResampler:
         if image.dtype.kind == "f" and not self._points:
             return self._normalised(image, shape, channels)
         out = np.zeros(shape, image.dtype)
-        if not self._points and self._box is not None:
+        if not self._points and self.box is not None:
             # Where W = 1 no uncovered neighbour has a weight (one below 1e-4
             # is 0 at cv2's 1/32 px): no need to zero them first; after, the
             # uncovered pixels are zeroed by a masked copy.
-            inside = self._remap(image, self._box)
-            covered = np.ascontiguousarray(self._covered_u8[self._box])
-            out[self._box] = cv2.bitwise_and(inside, inside, mask=covered).reshape(
-                out[self._box].shape)
+            inside = self._remap(image, self.box)
+            covered = np.ascontiguousarray(self._covered_u8[self.box])
+            out[self.box] = cv2.bitwise_and(inside, inside, mask=covered).reshape(
+                out[self.box].shape)
         if len(self._edge):
             edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
             edges *= self._edge_inverse[:, None]
@@ -378,11 +385,15 @@ def compose_planes(displacement_a_to_b: tuple[np.ndarray, np.ndarray], warp_b_to
     ``y`` planes, returning the composed warp's planes (each ``(rows_c,
     cols_c)`` float32, C-contiguous: ready for another remap)."""
     x, y = warp_planes(warp_b_to_c, "warp_b_to_c")
-    # Beyond b's edge the displacement is held (replicated), as compose() documents.
-    return tuple(np.add(base, cv2.remap(np.ascontiguousarray(d), x, y,
-                                         interpolation=cv2.INTER_LINEAR,
-                                         borderMode=cv2.BORDER_REPLICATE).reshape(base.shape))
-                 for base, d in zip((x, y), displacement_a_to_b))
+    planes = []
+    for base, d in zip((x, y), displacement_a_to_b):
+        # Beyond b's edge the displacement is held (replicated), as compose()
+        # documents; added in place (a new array would cost its page faults).
+        moved = cv2.remap(np.ascontiguousarray(d), x, y, interpolation=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE).reshape(base.shape)
+        moved += base
+        planes.append(moved)
+    return tuple(planes)
 
 
 def invert_warp(warp: np.ndarray, *, iterations: int = 20) -> np.ndarray:

@@ -110,10 +110,11 @@ class Rasterise(Transform):
 
 
 TRANSFORM = Rasterise(
-    # Still version 1: image3d is now compressed with zstd level 1 in 1 MiB
-    # blosc blocks (d3dfacs.image3d.FIXED_POINT_CODEC), but the stored values
-    # are unchanged (tested bit for bit) and zarr.json names the codec, so
-    # outputs written before stay valid and nothing downstream recomputes.
+    # Still version 1: image3d is now stored interleaved with blosc-lz4
+    # (d3dfacs.image3d.DEFAULT_ENCODING, read faster by every view), but the
+    # stored values are unchanged (tested bit for bit) and zarr.json names
+    # the codecs, so outputs written before stay valid and nothing
+    # downstream recomputes.
     name="rasterise", version="1",
     description="UV-to-3D images: the 3D position of every covered UV pixel, in mm.",
     params=(Param("precision_mm", float, 0.01, minimum=0.0, maximum=1.0,

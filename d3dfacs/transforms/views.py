@@ -308,8 +308,20 @@ class Renderings:
         if stored is None:
             return done["_resampler"](source[index])
         # A fixed-point 3D image: resample its int16 codes (the normalised
-        # average is linear) and decode once, as reading the source decodes.
-        return source.decode(done["_resampler"](stored[index]))
+        # average is linear) and decode once, in float32, where covered.
+        resampler = done["_resampler"]
+        codes = resampler(stored[index])
+        out = np.zeros(codes.shape, np.float32)
+        if resampler.box is None:
+            return out
+        inside = out[resampler.box]
+        np.multiply(codes[resampler.box], np.float32(source.attrs.get("scale_factor", 1.0)),
+                    out=inside)
+        offset = np.float32(source.attrs.get("add_offset", 0.0))
+        if offset:
+            inside += offset
+            inside[~resampler.covered[resampler.box]] = 0.0
+        return out
 
 
 class ComposedRenderings(Renderings):
