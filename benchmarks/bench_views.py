@@ -23,7 +23,8 @@ against the OpenCV decoding it replaced (``cv2.resize`` per component, then
 the identity and residual added); and Step 1's 3D image codes stored
 interleaved with lz4 (the default), as planes with lz4, and as planes with
 bit-shuffled zstd (the previous default): size, read
-and read + resample per frame.
+and read + resample per frame; and each method's warp residuals with
+blosc-lz4 (the default) and bit-shuffled zstd-1: size and read per frame.
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
         [--methods lk,lk_tps,aam_tps,aam_flow,aam_dense] [--difficulty paper]
@@ -159,6 +160,7 @@ def main(argv=None) -> None:
               f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {error:15.4f}", flush=True)
     _decode_ms(store, prefixes)
     _image3d_layouts(store, prefixes)
+    _residual_codecs(store, url, [m for m in args.methods.split(",")])
 
 
 def _image3d_layouts(store, prefixes) -> None:
@@ -197,6 +199,38 @@ def _image3d_layouts(store, prefixes) -> None:
                 resampled = min(resampled, (_cpu() - started) * 1e3 / len(codes))
             print(f"  {name:30s} {size:5.2f} MB/frame  read {read:5.1f} ms  "
                   f"read + resample {resampled:5.1f} ms")
+
+
+def _residual_codecs(store, url, steps) -> None:
+    """Each Step-2 method's stored warp residuals rewritten with blosc-lz4 +
+    byte shuffle (the default) and blosc-zstd-1 + bit shuffle in 1 MiB
+    blocks: MB per frame and the best of 3 passes' core-ms to read a frame."""
+    import zarr
+    from zarr.codecs import BloscCodec
+    from d3dfacs.transforms.views import renderings
+    codecs = {"lz4-shuffle": dict(cname="lz4", clevel=5, shuffle="shuffle", typesize=2),
+              "zstd1-bitshuffle-1MiB": dict(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                            typesize=2, blocksize=1 << 20)}
+    print("\nwarp_residual codecs (MB/frame, read ms/frame)")
+    with tempfile.TemporaryDirectory() as tmp:
+        for step in steps:
+            residual = np.asarray(renderings(store, _prefixes(store, step)[0]).residual[...])
+            cells = []
+            for name, codec in codecs.items():
+                path = f"{tmp}/{step}-{name}"
+                array = zarr.create_array(path, shape=residual.shape, dtype="int16",
+                                          chunks=(1,) + residual.shape[1:],
+                                          compressors=[BloscCodec(**codec)])
+                array[...] = residual
+                size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+                best = np.inf
+                for _ in range(3):
+                    started = _cpu()
+                    for i in range(len(residual)):
+                        array[i]
+                    best = min(best, (_cpu() - started) * 1e3 / len(residual))
+                cells.append(f"{name} {size / len(residual) / 1e6:.3f} MB {best:4.1f} ms")
+            print(f"  {step:10s} " + "   ".join(cells))
 
 
 def _decode_ms(store, prefixes) -> None:

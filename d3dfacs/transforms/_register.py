@@ -60,12 +60,11 @@ CACHE_VIEWS = Param("cache_views", bool, False,
 
 def _field_kwargs(shape, params):
     from zarr.codecs import BloscCodec
-    # Smooth or mostly-0 int16 planes: bit shuffle + zstd groups their high bits.
-    # Level 1 in 1 MiB blocks: a paper-size residual 0.06 MB, decoded in 2.2 ms
-    # (level 3 in blosc's default blocks: 0.08 MB, 4.7 ms), read by every view.
+    # Mostly-0 int16 planes, read by every view of every frame: blosc-lz4 with
+    # byte shuffle reads a paper-size residual ~2x faster than bit-shuffled
+    # zstd-1, for ~2x the bytes (~0.1-0.2 MB a frame; bench_views.py prints both).
     return {"chunks": (1,) + tuple(shape[1:]),
-            "compressors": [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
-                                       typesize=2, blocksize=1 << 20)]}
+            "compressors": [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)]}
 
 
 def field_outputs(name: str = WARP_FIELD) -> tuple[OutputSpec, OutputSpec]:
