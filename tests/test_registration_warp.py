@@ -204,6 +204,11 @@ def test_masked_resampling_equals_the_brute_force_average(dtype):
         assert np.abs(values[both] - expected[both]).max() <= limit, label
         assert not values[~hit].any(), label
     assert covered.mean() < 0.95                  # the hole and edge were exercised
+    # With the input as scratch space: the same values out, and the input's back.
+    scratch = image.copy()
+    np.testing.assert_array_equal(MaskedResampler(mask, warp)(scratch, overwrite_input=True),
+                                  MaskedResampler(mask, warp)(image))
+    np.testing.assert_array_equal(scratch, image)
 
 
 def test_bad_warp_shape_raises():

@@ -246,24 +246,39 @@ class MaskedResampler:
         self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
             if self._points else None
 
-    def _remap(self, image: np.ndarray, box=(slice(None), slice(None))) -> np.ndarray:
-        """``image`` sampled at the warp's positions over the output pixels ``box``."""
+    def _remap(self, image: np.ndarray, box=(slice(None), slice(None)),
+               scratch: bool = False) -> np.ndarray:
+        """``image`` sampled at the warp's positions over the output pixels
+        ``box``; with ``scratch`` an int16 ``image`` is flipped in place (and
+        back) rather than copied."""
         # Float maps for every dtype: cv2 quantises them to 1/32 px for integer
         # images itself, and its int16 and fixed-point-map paths are the slow
         # ones (1024x1280x3 int16: 14 ms, as offset uint16 from float maps: 9).
         x, y = self.x[box], self.y[box]
-        if image.dtype == np.int16:  # flipping the sign bit: int16 + 32768 as uint16
-            flipped = cv2.remap(image.view(np.uint16) ^ np.uint16(0x8000), x, y,
-                                interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                borderValue=(32768,) * 4)
-            flipped ^= np.uint16(0x8000)
-            return flipped.view(np.int16)
-        return cv2.remap(image, x, y, interpolation=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        if image.dtype != np.int16:
+            return cv2.remap(image, x, y, interpolation=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        # Flipping the sign bit: int16 + 32768 as uint16, the same integers.
+        sign = np.uint16(0x8000)
+        if scratch and image.flags.writeable:
+            offset = image.view(np.uint16)
+            offset ^= sign
+        else:
+            offset = image.view(np.uint16) ^ sign
+        try:
+            flipped = cv2.remap(offset, x, y, interpolation=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=(32768,) * 4)
+        finally:
+            if scratch and image.flags.writeable:
+                offset ^= sign  # the caller's values back
+        flipped ^= sign
+        return flipped.view(np.int16)
 
-    def __call__(self, image: np.ndarray) -> np.ndarray:
+    def __call__(self, image: np.ndarray, *, overwrite_input: bool = False) -> np.ndarray:
         """``image (rows_a, cols_a[, channels])`` resampled: ``(rows_b, cols_b[,
-        channels])`` of its dtype, 0 where not covered."""
+        channels])`` of its dtype, 0 where not covered. ``overwrite_input``:
+        ``image`` may serve as scratch space while this runs (an int16 image
+        holds other values meanwhile, and its own after), saving a copy."""
         image = np.ascontiguousarray(image)
         if image.shape[:2] != self.coverage.shape:
             raise ParameterError(f"image {image.shape} and mask {self.coverage.shape} do not match")
@@ -280,7 +295,7 @@ class MaskedResampler:
             # Where W = 1 no uncovered neighbour has a weight (one below 1e-4
             # is 0 at cv2's 1/32 px): no need to zero them first; after, the
             # uncovered pixels are zeroed by a masked copy.
-            inside = self._remap(image, self.box)
+            inside = self._remap(image, self.box, scratch=overwrite_input)
             covered = np.ascontiguousarray(self._covered_u8[self.box])
             out[self.box] = cv2.bitwise_and(inside, inside, mask=covered).reshape(
                 out[self.box].shape)

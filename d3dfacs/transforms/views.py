@@ -306,11 +306,11 @@ class Renderings:
         source = self._sources()[name]
         stored = getattr(source, "array", None)
         if stored is None:
-            return done["_resampler"](source[index])
+            return done["_resampler"](source[index], overwrite_input=True)
         # A fixed-point 3D image: resample its int16 codes (the normalised
         # average is linear) and decode once, in float32, where covered.
         resampler = done["_resampler"]
-        codes = resampler(stored[index])
+        codes = resampler(stored[index], overwrite_input=True)  # a fresh read: ours
         out = np.zeros(codes.shape, np.float32)
         if resampler.box is None:
             return out
