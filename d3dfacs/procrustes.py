@@ -88,15 +88,14 @@ def align_batch(source: np.ndarray, target: np.ndarray, *, scaling: bool = False
         mu_s = source.mean(axis=-2)
         mu_t = target.mean(axis=-2)
     else:
-        mu_s = np.einsum("n,fni->fi", w, source)
-        mu_t = np.einsum("n,fni->fi", w, target)
+        mu_s = w @ source
+        mu_t = w @ target
     src = source - mu_s[:, None, :]
     tgt = target - mu_t[:, None, :]
     wsrc = src if w is None else src * w[:, None]
     # cov[f] = sum_n tgt_n src_n^T (divided by n for the unweighted case); a
-    # single target broadcasts over the frames.
-    cov = np.einsum("gni,fnj->fij", tgt, wsrc) if tgt.shape[0] == 1 else \
-        np.einsum("fni,fnj->fij", tgt, wsrc)
+    # single target broadcasts over the frames. matmul, not einsum: BLAS, ~5x.
+    cov = np.matmul(np.swapaxes(tgt, -1, -2), wsrc)
     if w is None:
         cov /= n
     u, sigma, vt = np.linalg.svd(cov)
@@ -193,8 +192,7 @@ def apply_pose(shapes: np.ndarray, poses: np.ndarray) -> np.ndarray:
     poses = np.asarray(poses, dtype=np.float64)
     if poses.shape[-2:] != (4, 4):
         raise ParameterError(f"poses must have shape (..., 4, 4), got {poses.shape}")
-    out = (np.einsum("...ij,...nj->...ni", poses[..., :3, :3], shapes)
-           + poses[..., None, :3, 3])
+    out = shapes @ np.swapaxes(poses[..., :3, :3], -1, -2) + poses[..., None, :3, 3]
     return out.astype(np.result_type(shapes.dtype, np.float32), copy=False)
 
 
@@ -339,7 +337,7 @@ def generalised_procrustes(shapes, *, scaling: bool = False, max_iter: int = 20,
         for block in blocks():
             block = _check_points("shapes block", block)
             R, t, s = align_batch(block, mean, scaling=scaling, weights=weights)
-            aligned = s[:, None, None] * np.einsum("fij,fnj->fni", R, block) + t[:, None, :]
+            aligned = s[:, None, None] * (block @ np.swapaxes(R, -1, -2)) + t[:, None, :]
             total += aligned.sum(axis=0)
             count += block.shape[0]
         new_mean = centre(total / count)
@@ -360,7 +358,7 @@ def generalised_procrustes(shapes, *, scaling: bool = False, max_iter: int = 20,
     for block in blocks():
         block = _check_points("shapes block", block)
         R, t, s = align_batch(block, mean, scaling=scaling, weights=weights)
-        aligned = s[:, None, None] * np.einsum("fij,fnj->fni", R, block) + t[:, None, :]
+        aligned = s[:, None, None] * (block @ np.swapaxes(R, -1, -2)) + t[:, None, :]
         poses.append(_invert_similarity(pose_matrix(R, t, s)))
         before.append(_rms(block, mean))
         after.append(_rms(aligned, mean))

@@ -181,11 +181,13 @@ class OutputSink:
         # Every stored chunk carries a CRC-32C (d3dfacs.store.codecs).
         kwargs["compressors"] = with_checksum(kwargs.get("compressors", _derived_compressor()))
         kwargs.setdefault("dtype", out.dtype)  # a fixed-point encoding stores int16
+        # Written with the array's metadata (one zarr.json write, not two).
+        kwargs["attributes"] = {**kwargs.get("attributes", {}), "step": self._transform.name,
+                                **cf_attrs({"units": out.units}),
+                                "sequence_id": self._spec.sequence_id,
+                                "fingerprint": self._spec.fingerprint}
         array = self._begin().create_array(name, shape=tuple(int(s) for s in shape),
                                            overwrite=True, **kwargs)
-        array.attrs.update({"step": self._transform.name, **cf_attrs({"units": out.units}),
-                            "sequence_id": self._spec.sequence_id,
-                            "fingerprint": self._spec.fingerprint})
         self.created.append(name)
         return fixed_point_view(array)
 
