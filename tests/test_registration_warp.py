@@ -209,6 +209,13 @@ def test_masked_resampling_equals_the_brute_force_average(dtype):
     np.testing.assert_array_equal(MaskedResampler(mask, warp)(scratch, overwrite_input=True),
                                   MaskedResampler(mask, warp)(image))
     np.testing.assert_array_equal(scratch, image)
+    if np.issubdtype(dtype, np.integer):  # the box alone: the whole frame's values there
+        whole = MaskedResampler(mask, warp)
+        frame = whole(image)
+        np.testing.assert_array_equal(whole.inside(image), frame[whole.box])
+        outside = np.ones(frame.shape[:2], bool)
+        outside[whole.box] = False
+        assert not frame[outside].any() and not whole.covered[outside].any()
 
 
 def test_bad_warp_shape_raises():

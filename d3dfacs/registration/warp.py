@@ -242,9 +242,16 @@ class MaskedResampler:
         edge = self.covered if self._points else self.covered & (weight < 1.0 - 1e-4)
         self._edge = np.flatnonzero(edge)
         self._edge_inverse = (1.0 / weight.reshape(-1)[self._edge]).astype(np.float32)
+        self._edge_in_box = None
         # The edge pixels' neighbours, found once for every image.
         self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
             if self._points else None
+
+    @property
+    def points(self) -> bool:
+        """Whether the warp samples a few points (each averaged by a gather)
+        rather than a frame."""
+        return self._points
 
     def _remap(self, image: np.ndarray, box=(slice(None), slice(None)),
                scratch: bool = False) -> np.ndarray:
@@ -291,19 +298,44 @@ class MaskedResampler:
         if image.dtype.kind == "f" and not self._points:
             return self._normalised(image, shape, channels)
         out = np.zeros(shape, image.dtype)
-        if not self._points and self.box is not None:
-            # Where W = 1 no uncovered neighbour has a weight (one below 1e-4
-            # is 0 at cv2's 1/32 px): no need to zero them first; after, the
-            # uncovered pixels are zeroed by a masked copy.
-            inside = self._remap(image, self.box, scratch=overwrite_input)
-            covered = np.ascontiguousarray(self._covered_u8[self.box])
-            out[self.box] = cv2.bitwise_and(inside, inside, mask=covered).reshape(
-                out[self.box].shape)
+        if not self._points:
+            if self.box is not None:
+                out[self.box] = self.inside(image, overwrite_input=overwrite_input)
+            return out
         if len(self._edge):
-            edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
-            edges *= self._edge_inverse[:, None]
-            out.reshape(-1, channels)[self._edge] = _cast_like(edges, image.dtype)
+            out.reshape(-1, channels)[self._edge] = self._edge_values(image, channels)
         return out
+
+    def inside(self, image: np.ndarray, *, overwrite_input: bool = False) -> np.ndarray:
+        """An integer image resampled over :attr:`box` only: ``out[box]`` of
+        :meth:`__call__`, ``(box_rows, box_cols[, channels])``, without
+        making (or later copying) the whole frame."""
+        image = np.ascontiguousarray(image)
+        if self._points or self.box is None or image.dtype.kind not in "iu" or \
+                image.dtype.type not in _REMAP_DTYPES or image.shape[:2] != self.coverage.shape:
+            raise ParameterError("MaskedResampler.inside: an integer image of the mask's shape "
+                                 "resampled over a covered frame")
+        channels = 1 if image.ndim == 2 else image.shape[2]
+        # Where W = 1 no uncovered neighbour has a weight (one below 1e-4 is 0
+        # at cv2's 1/32 px): no need to zero them first; after, the uncovered
+        # pixels are zeroed by a masked copy.
+        values = self._remap(image, self.box, scratch=overwrite_input)
+        covered = np.ascontiguousarray(self._covered_u8[self.box])
+        rows, cols = (s.stop - s.start for s in self.box)
+        values = cv2.bitwise_and(values, values, mask=covered).reshape(
+            (rows, cols) + image.shape[2:])
+        if len(self._edge):
+            if self._edge_in_box is None:  # the edge pixels' flat indices in the box
+                r, c = np.divmod(self._edge, self.covered.shape[1])
+                self._edge_in_box = (r - self.box[0].start) * cols + (c - self.box[1].start)
+            values.reshape(-1, channels)[self._edge_in_box] = self._edge_values(image, channels)
+        return values
+
+    def _edge_values(self, image: np.ndarray, channels: int) -> np.ndarray:
+        """The normalised average at the edge pixels, in ``image``'s dtype."""
+        edges = self._gather(image.reshape(image.shape[:2] + (channels,)))
+        edges *= self._edge_inverse[:, None]
+        return _cast_like(edges, image.dtype)
 
     def _normalised(self, image: np.ndarray, shape, channels: int) -> np.ndarray:
         """A float image: every pixel's remapped covered sum times ``1 / W``

@@ -309,14 +309,14 @@ class Renderings:
             return done["_resampler"](source[index], overwrite_input=True)
         # A fixed-point 3D image: resample its int16 codes (the normalised
         # average is linear) and decode once, in float32, where covered.
-        resampler = done["_resampler"]
-        codes = resampler(stored[index], overwrite_input=True)  # a fresh read: ours
-        out = np.zeros(codes.shape, np.float32)
+        resampler, codes = done["_resampler"], stored[index]
+        out = np.zeros(resampler.covered.shape + codes.shape[2:], np.float32)
         if resampler.box is None:
             return out
         inside = out[resampler.box]
-        np.multiply(codes[resampler.box], np.float32(source.attrs.get("scale_factor", 1.0)),
-                    out=inside)
+        resampled = resampler(codes)[resampler.box] if resampler.points else \
+            resampler.inside(codes, overwrite_input=True)  # a fresh read: ours
+        np.multiply(resampled, np.float32(source.attrs.get("scale_factor", 1.0)), out=inside)
         offset = np.float32(source.attrs.get("add_offset", 0.0))
         if offset:
             inside += offset
