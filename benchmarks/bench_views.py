@@ -21,9 +21,9 @@ and the largest warp difference between the views and the exact warps (px).
 Last, the warp decode alone (one paper-size frame, best of 10, ms): the one-pass kernel
 against the OpenCV decoding it replaced (``cv2.resize`` per component, then
 the identity and residual added); and Step 1's 3D image codes stored
-interleaved with lz4 (the default), as planes with lz4, and as planes with
-bit-shuffled zstd (the previous default): size, read
-and read + resample per frame; and each method's warp residuals with
+as planes with lz4 (the default), interleaved with lz4, and as planes with
+bit-shuffled zstd (the previous default): size, write, read and read +
+resample per frame; and each method's warp residuals with
 blosc-lz4 (the default) and bit-shuffled zstd-1: size and read per frame.
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
@@ -164,10 +164,10 @@ def main(argv=None) -> None:
 
 
 def _image3d_layouts(store, prefixes) -> None:
-    """Step 1's 3D image codes, one sequence's frames rewritten in the
-    interleaved (default) and planar encodings: MB per frame and the best of
-    3 passes' core-ms per frame to read the codes, and to read them and
-    resample them as a 3D image view does."""
+    """Step 1's 3D image codes, one sequence's frames rewritten in three
+    encodings (the default ``int16-planar-lz4`` first): MB per frame and the
+    best of 3 passes' core-ms per frame to write the codes, to read them, and
+    to read and resample them as a 3D image view does."""
     import zarr
     from d3dfacs.image3d import encoding_candidates
     from d3dfacs.registration.warp import MaskedResampler
@@ -180,14 +180,18 @@ def _image3d_layouts(store, prefixes) -> None:
     print(f"\nStep 1's 3D image codes ({len(codes)} frames; read = the int16 codes, "
           "+ resample = as a view)")
     with tempfile.TemporaryDirectory() as tmp:
-        for name in ("int16-lz4", "int16-planar-lz4", "int16-planar-bitshuffle-zstd"):
+        for name in ("int16-planar-lz4", "int16-lz4", "int16-planar-bitshuffle-zstd"):
             kwargs = dict(encoding_candidates(codes.shape, 0.01)[name])
             kwargs.pop("attributes", None)
             array = zarr.create_array(f"{tmp}/{name}", shape=codes.shape, **kwargs)
-            array[...] = codes
+            write = read = resampled = np.inf
+            for _ in range(3):
+                started = _cpu()
+                for i in range(len(codes)):
+                    array[i] = codes[i]
+                write = min(write, (_cpu() - started) * 1e3 / len(codes))
             size = sum(f.stat().st_size for f in Path(f"{tmp}/{name}").rglob("*")
                        if f.is_file()) / len(codes) / 1e6
-            read = resampled = np.inf
             for _ in range(3):
                 started = _cpu()
                 for i in range(len(codes)):
@@ -197,7 +201,7 @@ def _image3d_layouts(store, prefixes) -> None:
                 for i in range(len(codes)):
                     MaskedResampler(masks[i], planes[i])(array[i])
                 resampled = min(resampled, (_cpu() - started) * 1e3 / len(codes))
-            print(f"  {name:30s} {size:5.2f} MB/frame  read {read:5.1f} ms  "
+            print(f"  {name:30s} {size:5.2f} MB/frame  write {write:5.1f} ms  read {read:5.1f} ms  "
                   f"read + resample {resampled:5.1f} ms")
 
 

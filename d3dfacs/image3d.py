@@ -27,7 +27,7 @@ DEFAULT_PRECISION_MM = 0.01
 
 #: Names of the default bounded-error and lossless encodings in
 #: :func:`encoding_candidates`.
-DEFAULT_ENCODING = "int16-lz4"
+DEFAULT_ENCODING = "int16-planar-lz4"
 LOSSLESS_ENCODING = "float32-planar-lz4"
 
 _INT16_MAX = 32767
@@ -426,15 +426,15 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
                          offset_mm: float = 0.0) -> dict:
     """Keyword arguments of ``zarr.create_array`` for a sequence of 3D images.
 
-    The array is ``(frame, v, u, xyz)`` mm with one chunk per frame. The
-    int16 codes stay interleaved (x, y, z per pixel, as a frame is read and
-    resampled) and are compressed with Blosc-LZ4 with byte shuffle
-    (``int16-lz4``): every view of a registration reads its frame's 3D
-    image, and this decodes ~2x faster than the planes (``TransposeCodec``)
-    with bit-shuffled zstd (:data:`FIXED_POINT_CODEC`,
-    ``int16-planar-bitshuffle-zstd``, the default until the views), which
-    store ~2x smaller; ``schemas/image3d.md`` has both. float32 stays planar
-    (:data:`LOSSLESS_CODEC`).
+    The array is ``(frame, v, u, xyz)`` mm with one chunk per frame. Inside
+    a chunk the int16 codes are stored as planes (``TransposeCodec``, each
+    plane a smooth image) compressed with Blosc-LZ4 and byte shuffle
+    (``int16-planar-lz4``): every view of a registration reads its frame's
+    3D image, and this reads ~1.4x faster than bit-shuffled zstd
+    (:data:`FIXED_POINT_CODEC`, ``int16-planar-bitshuffle-zstd``, the
+    default until the views), which stores ~1.3x smaller, and writes faster
+    than either the zstd planes or interleaved codes (``schemas/image3d.md``).
+    float32 stays planar (:data:`LOSSLESS_CODEC`).
     With ``precision_mm`` the array's dtype is int16 holding
     ``round((x - offset_mm) / precision_mm)``, with the CF attributes
     ``scale_factor = precision_mm`` and ``add_offset = offset_mm``; write

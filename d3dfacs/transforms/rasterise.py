@@ -110,7 +110,7 @@ class Rasterise(Transform):
 
 
 TRANSFORM = Rasterise(
-    # Still version 1: image3d is now stored interleaved with blosc-lz4
+    # Still version 1: image3d is now stored as planes with blosc-lz4
     # (d3dfacs.image3d.DEFAULT_ENCODING, read faster by every view), but the
     # stored values are unchanged (tested bit for bit) and zarr.json names
     # the codecs, so outputs written before stay valid and nothing
