@@ -10,12 +10,15 @@ read) and with ``cache_views=true`` (also stores ``warp``, ``texture``,
 
 - MB per frame stored (the bytes of the step's prefixes / frames),
 - core-seconds per frame of the run (user + system CPU of this process),
-- view read ms per frame (best of 3 passes): core-ms to read ``texture``,
-  ``image3d`` and ``mask`` of every frame through :func:`d3dfacs.transforms.views.open_output`
-  (computed), and the same reads of the stored arrays (cache), with the
-  ratio; then each view read alone per frame (``texture``: what the
-  evaluation and the texture model read; ``image3d``; ``mask``; ``warp``)
-  and the stored ``texture``,
+- view read ms per frame (best of 3 passes, once a sequence is open: its
+  frames 2..n): core-ms to read ``texture``, ``image3d`` and ``mask`` of a
+  frame through :func:`d3dfacs.transforms.views.open_output` (computed),
+  and the same reads of the stored arrays (cache), with the ratio; then
+  each view read alone per frame (``texture``: what the evaluation and the
+  texture model read; ``image3d``; ``mask``; ``warp``) and the stored
+  ``texture``; and "open ms", what opening a sequence's three views adds
+  once per sequence (its arrays opened, a composed output's template warp
+  decoded: spread over ~90 frames in the corpus),
 
 and the largest warp difference between the views and the exact warps (px).
 Last, the warp decode alone (one paper-size frame, best of 10, ms): the one-pass kernel
@@ -74,21 +77,33 @@ def _prefixes(store, step):
 
 
 def _read_ms(store, prefixes, n_frames: int, names=("texture", "image3d", "mask"),
-             passes: int = 3) -> float:
-    """Core-ms per frame to read ``names`` of every frame, opening included:
-    the best of ``passes`` passes (this machine's cores are shared, and a
-    neighbour's load only ever adds time: the timeit convention)."""
+             passes: int = 3) -> tuple[float, float]:
+    """Core-ms to read ``names`` of every frame through ``open_output``: per
+    frame once a sequence is open (frames 2..n; the best of ``passes``
+    passes: this machine's cores are shared, and a neighbour's load only
+    ever adds time, the timeit convention), and per sequence the opening
+    plus its first frame's extra cost (its arrays opened, a composed
+    output's template warp decoded)."""
     from d3dfacs.transforms.views import open_output
-    best = np.inf
+    best = (np.inf, np.inf)
     for _ in range(passes):
         store.__dict__.pop("_renderings", None)  # no frame left over from an earlier read
-        started = _cpu()
+        opening = steady = 0.0
         for prefix in prefixes:
+            started = _cpu()
             arrays = [open_output(store, prefix, n) for n in names]
-            for i in range(arrays[0].shape[0]):
+            for array in arrays:
+                np.asarray(array[0])
+            first = _cpu() - started
+            started = _cpu()
+            for i in range(1, arrays[0].shape[0]):
                 for array in arrays:
                     np.asarray(array[i])
-        best = min(best, (_cpu() - started) * 1e3 / n_frames)
+            steady += _cpu() - started
+            opening += first
+        frames = n_frames - len(prefixes)
+        per_frame = steady * 1e3 / frames
+        best = (min(best[0], per_frame), min(best[1], opening * 1e3 / len(prefixes) - per_frame))
     return best
 
 
@@ -139,7 +154,8 @@ def main(argv=None) -> None:
     print(f"rasterise: {_bytes(url, _prefixes(store, 'rasterise')) / n_frames / 1e6:.2f} MB/frame")
     print(f"\n{'step':<18} {'MB/frame':>9} {'cache MB':>9} {'ratio':>6} {'core-s/fr':>9} "
           f"{'cache':>6} {'3 views ms':>10} {'cache ms':>9} {'ratio':>6} {'texture':>8} "
-          f"{'image3d':>8} {'mask':>6} {'warp':>6} {'cached tex':>10} {'max warp err px':>15}")
+          f"{'image3d':>8} {'mask':>6} {'warp':>6} {'cached tex':>10} {'open ms':>9} "
+          f"{'max warp err px':>15}")
     steps = [(m, m, {}) for m in args.methods.split(",")]
     steps.append(("register_global", "global_aam_dense", {"method": "aam_dense"}))
     for transform, step, params in steps:
@@ -148,16 +164,18 @@ def main(argv=None) -> None:
             seconds = _run(store, transform, {**params, "cache_views": cache})
             store.refresh()
             prefixes = _prefixes(store, step)
+            three = _read_ms(store, prefixes, n_frames)
             figures[cache] = (_bytes(url, prefixes) / n_frames / 1e6, seconds / n_frames,
-                              _read_ms(store, prefixes, n_frames),
-                              [_read_ms(store, prefixes, n_frames, (name,))
-                               for name in ("texture", "image3d", "mask", "warp")])
+                              three, [_read_ms(store, prefixes, n_frames, (name,))[0]
+                                      for name in ("texture", "image3d", "mask", "warp")])
             if cache:
                 error = _warp_error(store, prefixes)
-        (mb, cs, ms, alone), (cmb, ccs, cms, cached) = figures[False], figures[True]
+        (mb, cs, (ms, opening), alone), (cmb, ccs, (cms, _), cached) = figures[False], \
+            figures[True]
         print(f"{step:<18} {mb:9.3f} {cmb:9.2f} {cmb / mb:6.1f} {cs:9.3f} {ccs:6.3f} "
               f"{ms:10.1f} {cms:9.1f} {ms / cms:6.2f} {alone[0]:8.1f} {alone[1]:8.1f} "
-              f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {error:15.4f}", flush=True)
+              f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {opening:9.1f} "
+              f"{error:15.4f}", flush=True)
     _decode_ms(store, prefixes)
     _image3d_layouts(store, prefixes)
     _residual_codecs(store, url, [m for m in args.methods.split(",")])
