@@ -27,7 +27,7 @@ the identity and residual added); and Step 1's 3D image codes stored
 as planes with lz4 (the default), interleaved with lz4, and as planes with
 bit-shuffled zstd (the previous default): size, write, read and read +
 resample per frame; and each method's warp residuals with
-blosc-lz4 (the default) and bit-shuffled zstd-1: size and read per frame.
+blosc-lz4 and bit-shuffled zstd-1 (the default): size and read per frame.
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
         [--methods lk,lk_tps,aam_tps,aam_flow,aam_dense] [--difficulty paper]
@@ -225,8 +225,8 @@ def _image3d_layouts(store, prefixes) -> None:
 
 def _residual_codecs(store, url, steps) -> None:
     """Each Step-2 method's stored warp residuals rewritten with blosc-lz4 +
-    byte shuffle (the default) and blosc-zstd-1 + bit shuffle in 1 MiB
-    blocks: MB per frame and the best of 3 passes' core-ms to read a frame."""
+    byte shuffle and blosc-zstd-1 + bit shuffle in 1 MiB blocks (the
+    default): MB per frame and the best of 3 passes' core-ms to read a frame."""
     import zarr
     from zarr.codecs import BloscCodec
     from d3dfacs.transforms.views import renderings

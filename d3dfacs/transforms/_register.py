@@ -60,11 +60,13 @@ CACHE_VIEWS = Param("cache_views", bool, False,
 
 def _field_kwargs(shape, params):
     from zarr.codecs import BloscCodec
-    # Mostly-0 int16 planes, read by every view of every frame: blosc-lz4 with
-    # byte shuffle reads a paper-size residual ~2x faster than bit-shuffled
-    # zstd-1, for ~2x the bytes (~0.1-0.2 MB a frame; bench_views.py prints both).
+    # Mostly-0 int16 planes, read by every view of every frame: bit-shuffled
+    # zstd-1 in 1 MiB blocks. blosc-lz4 reads ~1 ms faster but stores 2-3x the
+    # bytes, which puts lk's 90-frame sequences over 0.5 MB a frame
+    # (bench_views.py prints both codecs; bench_pipeline.py --frames 90 the sizes).
     return {"chunks": (1,) + tuple(shape[1:]),
-            "compressors": [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)]}
+            "compressors": [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                       typesize=2, blocksize=1 << 20)]}
 
 
 def field_outputs(name: str = WARP_FIELD) -> tuple[OutputSpec, OutputSpec]:
