@@ -3,8 +3,9 @@
 Kept apart from :mod:`.warp_codec` so that importing it does not import
 numba. Why hand-written: with OpenCV, decoding is a ``cv2.resize`` and a
 crop per component, then an identity add and a residual add, each a pass
-over the whole frame; one loop is ~2x faster (9 -> 6 ms a 1024x1280 warp,
-``benchmarks/bench_warp_codec.py``).
+over the whole frame; one loop is 1.2-1.4x faster in most runs of
+``benchmarks/bench_views.py`` ("warp decode": ~3 ms a 1024x1280 warp; once
+0.8x on a busy machine), and it is the decoder's one definition.
 """
 from __future__ import annotations
 
