@@ -247,12 +247,6 @@ class MaskedResampler:
         self._edge_neighbours = (indices[:, self._edge], weights[:, self._edge]) \
             if self._points else None
 
-    @property
-    def points(self) -> bool:
-        """Whether the warp samples a few points (each averaged by a gather)
-        rather than a frame."""
-        return self._points
-
     def _remap(self, image: np.ndarray, box=(slice(None), slice(None)),
                scratch: bool = False) -> np.ndarray:
         """``image`` sampled at the warp's positions over the output pixels
@@ -309,7 +303,10 @@ class MaskedResampler:
     def inside(self, image: np.ndarray, *, overwrite_input: bool = False) -> np.ndarray:
         """An integer image resampled over :attr:`box` only: ``out[box]`` of
         :meth:`__call__`, ``(box_rows, box_cols[, channels])``, without
-        making (or later copying) the whole frame."""
+        making (or later copying) the whole frame (a few points: gathered
+        as :meth:`__call__` does, then cut)."""
+        if self._points and self.box is not None:
+            return self(image)[self.box]
         image = np.ascontiguousarray(image)
         if self._points or self.box is None or image.dtype.kind not in "iu" or \
                 image.dtype.type not in _REMAP_DTYPES or image.shape[:2] != self.coverage.shape:

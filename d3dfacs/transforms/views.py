@@ -306,7 +306,7 @@ class Renderings:
         source = self._sources()[name]
         stored = getattr(source, "array", None)
         if stored is None:
-            return done["_resampler"](source[index], overwrite_input=True)
+            return done["_resampler"](source[index])
         # A fixed-point 3D image: resample its int16 codes (the normalised
         # average is linear) and decode once, in float32, where covered.
         resampler, codes = done["_resampler"], stored[index]
@@ -314,9 +314,8 @@ class Renderings:
         if resampler.box is None:
             return out
         inside = out[resampler.box]
-        resampled = resampler(codes)[resampler.box] if resampler.points else \
-            resampler.inside(codes, overwrite_input=True)  # a fresh read: ours
-        np.multiply(resampled, np.float32(source.attrs.get("scale_factor", 1.0)), out=inside)
+        np.multiply(resampler.inside(codes, overwrite_input=True),  # a fresh read: ours
+                    np.float32(source.attrs.get("scale_factor", 1.0)), out=inside)
         offset = np.float32(source.attrs.get("add_offset", 0.0))
         if offset:
             inside += offset
