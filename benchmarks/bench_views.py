@@ -23,11 +23,14 @@ read) and with ``cache_views=true`` (also stores ``warp``, ``texture``,
 and the largest warp difference between the views and the exact warps (px).
 Last, the warp decode alone (one paper-size frame, best of 10, ms): the one-pass kernel
 against the OpenCV decoding it replaced (``cv2.resize`` per component, then
-the identity and residual added); and Step 1's 3D image codes stored
-as planes with lz4 (the default), interleaved with lz4, and as planes with
-bit-shuffled zstd (the previous default): size, write, read and read +
-resample per frame; and each method's warp residuals with
-blosc-lz4 and bit-shuffled zstd-1 (the default): size and read per frame.
+the identity and residual added); each array a view reads, read by zarr
+and by :func:`d3dfacs.store.chunk_read.read_frame` (what the views use);
+Step 1's 3D image codes stored as planes with lz4 (the default), interleaved
+with lz4, and as planes with bit-shuffled zstd (the previous default): size,
+write, read and read + resample per frame; each method's warp residuals with
+unshuffled zstd-1 (the default), bit-shuffled zstd-1 (the previous default)
+and blosc-lz4; and Step 1's masks with lz4 unshuffled (the default) and
+bit-shuffled: size and read per frame.
 
     nice -n 10 python benchmarks/bench_views.py [--frames 6] [--workdir DIR]
         [--methods lk,lk_tps,aam_tps,aam_flow,aam_dense] [--difficulty paper]
@@ -177,8 +180,65 @@ def main(argv=None) -> None:
               f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {opening:9.1f} "
               f"{error:15.4f}", flush=True)
     _decode_ms(store, prefixes)
+    _chunk_reads(store, prefixes)
     _image3d_layouts(store, prefixes)
     _residual_codecs(store, url, [m for m in args.methods.split(",")])
+    _mask_codecs(store, prefixes)
+
+
+def _best_ms(read, n: int, passes: int = 3) -> float:
+    """Best of ``passes`` passes' core-ms per call of ``read(i)``, ``i < n``."""
+    best = np.inf
+    for _ in range(passes):
+        started = _cpu()
+        for i in range(n):
+            read(i)
+        best = min(best, (_cpu() - started) * 1e3 / n)
+    return best
+
+
+def _chunk_reads(store, prefixes) -> None:
+    """Each array a view reads per frame, read by zarr (``array[i]``) and by
+    :func:`d3dfacs.store.chunk_read.read_frame` (what the views use): core-ms
+    per frame, best of 3 passes, and whether the two agree."""
+    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.transforms.views import renderings
+    views = renderings(store, prefixes[0]).frame_warps
+    sources = views._sources()
+    arrays = {"texture": sources["texture"], "image3d codes": sources["image3d"].array,
+              "mask": sources["mask"], "warp_field": views.field, "warp_residual": views.residual}
+    print("\nchunk reads per frame (core-ms): zarr array[i] vs read_frame")
+    for name, array in arrays.items():
+        n = array.shape[0]
+        same = all(np.array_equal(np.asarray(array[i]), read_frame(array, i)) for i in range(n))
+        zarr_ms = _best_ms(lambda i: array[i], n)
+        ours = _best_ms(lambda i: read_frame(array, i), n)
+        print(f"  {name:14s} zarr {zarr_ms:5.2f}  read_frame {ours:5.2f}  ({zarr_ms / ours:.1f}x)"
+              f"  {'identical' if same else 'DIFFERENT'}")
+
+
+def _mask_codecs(store, prefixes) -> None:
+    """One sequence's Step-1 masks rewritten with blosc-lz4 unshuffled (the
+    default) and bit-shuffled (the previous default): MB and read core-ms per frame."""
+    import zarr
+    from zarr.codecs import BloscCodec
+    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.transforms.views import renderings
+    masks = np.asarray(renderings(store, prefixes[0])._sources()["mask"][...])
+    print("\nmask codecs (one sequence's Step-1 masks: MB/frame, read ms/frame)")
+    with tempfile.TemporaryDirectory() as tmp:
+        cells = []
+        for shuffle in ("noshuffle", "bitshuffle"):
+            path = f"{tmp}/{shuffle}"
+            array = zarr.create_array(path, shape=masks.shape, dtype="bool",
+                                      chunks=(1,) + masks.shape[1:],
+                                      compressors=[BloscCodec(cname="lz4", clevel=5,
+                                                              shuffle=shuffle, typesize=1)])
+            array[...] = masks
+            size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+            ms = _best_ms(lambda i: read_frame(array, i), len(masks))
+            cells.append(f"lz4-{shuffle} {size / len(masks) / 1e6:.4f} MB {ms:4.2f} ms")
+        print("  " + "   ".join(cells))
 
 
 def _image3d_layouts(store, prefixes) -> None:
@@ -189,20 +249,21 @@ def _image3d_layouts(store, prefixes) -> None:
     import zarr
     from d3dfacs.image3d import encoding_candidates
     from d3dfacs.registration.warp import MaskedResampler
+    from d3dfacs.store.chunk_read import read_frame
     from d3dfacs.transforms.views import renderings
     views = renderings(store, prefixes[0])
     sources = views._sources()
     codes = np.asarray(sources["image3d"].array[...])
     masks = np.asarray(sources["mask"][...])
     planes = [views.planes(i) for i in range(len(codes))]
-    print(f"\nStep 1's 3D image codes ({len(codes)} frames; read = the int16 codes, "
-          "+ resample = as a view)")
+    print(f"\nStep 1's 3D image codes ({len(codes)} frames; read = the int16 codes by "
+          "read_frame, + resample = as a view)")
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("int16-planar-lz4", "int16-lz4", "int16-planar-bitshuffle-zstd"):
             kwargs = dict(encoding_candidates(codes.shape, 0.01)[name])
             kwargs.pop("attributes", None)
             array = zarr.create_array(f"{tmp}/{name}", shape=codes.shape, **kwargs)
-            write = read = resampled = np.inf
+            write = np.inf
             for _ in range(3):
                 started = _cpu()
                 for i in range(len(codes)):
@@ -210,29 +271,26 @@ def _image3d_layouts(store, prefixes) -> None:
                 write = min(write, (_cpu() - started) * 1e3 / len(codes))
             size = sum(f.stat().st_size for f in Path(f"{tmp}/{name}").rglob("*")
                        if f.is_file()) / len(codes) / 1e6
-            for _ in range(3):
-                started = _cpu()
-                for i in range(len(codes)):
-                    array[i]
-                read = min(read, (_cpu() - started) * 1e3 / len(codes))
-                started = _cpu()
-                for i in range(len(codes)):
-                    MaskedResampler(masks[i], planes[i])(array[i])
-                resampled = min(resampled, (_cpu() - started) * 1e3 / len(codes))
+            read = _best_ms(lambda i: read_frame(array, i), len(codes))
+            resampled = _best_ms(lambda i: MaskedResampler(masks[i], planes[i])(
+                read_frame(array, i)), len(codes))
             print(f"  {name:30s} {size:5.2f} MB/frame  write {write:5.1f} ms  read {read:5.1f} ms  "
                   f"read + resample {resampled:5.1f} ms")
 
 
 def _residual_codecs(store, url, steps) -> None:
-    """Each Step-2 method's stored warp residuals rewritten with blosc-lz4 +
-    byte shuffle and blosc-zstd-1 + bit shuffle in 1 MiB blocks (the
-    default): MB per frame and the best of 3 passes' core-ms to read a frame."""
+    """Each Step-2 method's stored warp residuals rewritten with blosc-zstd-1
+    unshuffled in 1 MiB blocks (the default), bit-shuffled (the previous
+    default) and blosc-lz4 + byte shuffle: MB per frame and the best of 3
+    passes' core-ms to read a frame (by ``read_frame``, as the views read it)."""
     import zarr
     from zarr.codecs import BloscCodec
+    from d3dfacs.store.chunk_read import read_frame
     from d3dfacs.transforms.views import renderings
-    codecs = {"lz4-shuffle": dict(cname="lz4", clevel=5, shuffle="shuffle", typesize=2),
-              "zstd1-bitshuffle-1MiB": dict(cname="zstd", clevel=1, shuffle="bitshuffle",
-                                            typesize=2, blocksize=1 << 20)}
+    zstd = dict(cname="zstd", clevel=1, typesize=2, blocksize=1 << 20)
+    codecs = {"zstd1-1MiB": dict(zstd, shuffle="noshuffle"),
+              "zstd1-bitshuffle-1MiB": dict(zstd, shuffle="bitshuffle"),
+              "lz4-shuffle": dict(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)}
     print("\nwarp_residual codecs (MB/frame, read ms/frame)")
     with tempfile.TemporaryDirectory() as tmp:
         for step in steps:
@@ -245,12 +303,7 @@ def _residual_codecs(store, url, steps) -> None:
                                           compressors=[BloscCodec(**codec)])
                 array[...] = residual
                 size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-                best = np.inf
-                for _ in range(3):
-                    started = _cpu()
-                    for i in range(len(residual)):
-                        array[i]
-                    best = min(best, (_cpu() - started) * 1e3 / len(residual))
+                best = _best_ms(lambda i: read_frame(array, i), len(residual))
                 cells.append(f"{name} {size / len(residual) / 1e6:.3f} MB {best:4.1f} ms")
             print(f"  {step:10s} " + "   ".join(cells))
 

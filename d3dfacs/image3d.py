@@ -471,12 +471,17 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
 
 
 def mask_array_kwargs(shape: tuple[int, ...] = (1024, 1280)) -> dict:
-    """``zarr.create_array`` keyword arguments for ``(frame, v, u)`` bool masks."""
+    """``zarr.create_array`` keyword arguments for ``(frame, v, u)`` bool masks.
+
+    blosc-lz4 unshuffled: a face mask's bytes are long runs of 0 and 1, which
+    lz4 takes as they are (1024x1280: ~15 KB, decoded in ~0.1 ms); bit-shuffled
+    it was ~11 KB but ~0.5 ms, paid by every view of every frame
+    (``benchmarks/bench_views.py``, "mask codecs")."""
     from zarr.codecs import BloscCodec
 
     rows, cols = _frame_shape(shape)
     return dict(chunks=(1, rows, cols), filters=None, serializer="auto",
-                compressors=[BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle",
+                compressors=[BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle",
                                         typesize=1)],
                 fill_value=False, dimension_names=("frame", "v", "u"),
                 attributes={"units": "1"})

@@ -32,6 +32,7 @@ import numpy as np
 from ..errors import StoreError
 from ..registration.warp import MaskedResampler, compose_planes, identity_planes
 from ..registration.warp_codec import decode_planes, decode_warp
+from ..store.chunk_read import read_frame
 
 #: The compact warp a registration stores (and its residual, :func:`residual_name`).
 WARP_FIELD = "warp_field"
@@ -253,8 +254,9 @@ class Renderings:
     def planes(self, index: int, identity: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``index``'s warp as ``x`` and ``y`` planes, (rows, cols)
         float32 px each (with ``identity=False`` its displacement's)."""
-        return decode_planes(self.field[index], self.residual[index], (self.rows, self.cols),
-                             self.factor, self.step_px, identity=identity)
+        return decode_planes(read_frame(self.field, index), read_frame(self.residual, index),
+                             (self.rows, self.cols), self.factor, self.step_px,
+                             identity=identity)
 
     def warp_at(self, index: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Frame ``index``'s warp at pixels ``(rows, cols)``, (n, 2) float32 px."""
@@ -289,7 +291,7 @@ class Renderings:
             ``mask`` (n,) bool and each of ``names``, (n, channels).
         """
         points = self.warp_at(index, rows, cols).reshape(-1, 1, 2)
-        resampler = MaskedResampler(self._sources()["mask"][index], points)
+        resampler = MaskedResampler(read_frame(self._sources()["mask"], index), points)
         done = {"_resampler": resampler}
         out = {"mask": resampler.covered[:, 0]}
         for name in names:
@@ -297,7 +299,7 @@ class Renderings:
         return out
 
     def _weights(self, index: int) -> dict:
-        resampler = MaskedResampler(self._sources()["mask"][index], self.planes(index))
+        resampler = MaskedResampler(read_frame(self._sources()["mask"], index), self.planes(index))
         return {"_resampler": resampler, "mask": resampler.covered}
 
     def _render(self, index: int, name: str, done: dict) -> np.ndarray:
@@ -306,10 +308,10 @@ class Renderings:
         source = self._sources()[name]
         stored = getattr(source, "array", None)
         if stored is None:
-            return done["_resampler"](source[index])
+            return done["_resampler"](read_frame(source, index))
         # A fixed-point 3D image: resample its int16 codes (the normalised
         # average is linear) and decode once, in float32, where covered.
-        resampler, codes = done["_resampler"], stored[index]
+        resampler, codes = done["_resampler"], read_frame(stored, index)
         out = np.zeros(resampler.covered.shape + codes.shape[2:], np.float32)
         if resampler.box is None:
             return out

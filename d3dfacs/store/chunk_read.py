@@ -1,0 +1,94 @@
+"""One frame of a one-frame-per-chunk array, read and decoded in this thread.
+
+Why not ``array[i]``: zarr 3.1 sends every read through its event-loop
+thread, and each blosc decode through ``asyncio.to_thread``; that round
+trip costs ~1.3 ms of CPU per read whatever the chunk's size
+(``benchmarks/bench_views.py``, "chunk read" line), and a view of a
+registration reads 4-5 chunks a frame. Here the chunk's file is read and
+decoded by the array's own zarr codecs, through the synchronous
+``_decode_sync`` that zarr's pipeline runs on its worker threads: the same
+bytes, checksum test and values as ``array[i]`` (tested against it). Later
+zarr releases add such a synchronous path themselves (zarr-python #3725,
+#3885); until this package can require one, this is it.
+
+Only where it applies: a local ``zarr.storage.LocalStore`` array whose
+chunks are whole frames, no sharding; anything else is read by zarr.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from ..errors import StoreError
+
+
+def _plan(array: zarr.Array):
+    """``(folder, codecs with specs, fill)`` for a frame-chunked local array,
+    or None where zarr must read it."""
+    plan = array.__dict__.get("_d3dfacs_chunk_plan", False)
+    if plan is not False:
+        return plan
+    plan = None
+    try:
+        from zarr.abc.codec import ArrayArrayCodec, ArrayBytesCodec
+        from zarr.core.buffer import default_buffer_prototype
+        meta, store = array.metadata, array.store_path.store
+        codecs = tuple(meta.codecs)
+        if isinstance(store, zarr.storage.LocalStore) and meta.zarr_format == 3 and \
+                tuple(array.chunks) == (1,) + tuple(array.shape[1:]) and \
+                all(hasattr(c, "_decode_sync") for c in codecs):
+            prototype = default_buffer_prototype()
+            spec = meta.get_chunk_spec((0,) * array.ndim, array.config, prototype)
+            steps = []
+            for codec in codecs:  # each codec decodes with the spec it was encoded under
+                steps.append((codec, spec))
+                if isinstance(codec, (ArrayArrayCodec, ArrayBytesCodec)):
+                    spec = codec.resolve_metadata(spec)
+            plan = (Path(store.root) / array.store_path.path, tuple(reversed(steps)), prototype)
+    except (AttributeError, TypeError, ValueError, ImportError):
+        plan = None  # another zarr: its own read path
+    array.__dict__["_d3dfacs_chunk_plan"] = plan
+    return plan
+
+
+def read_frame(array, index: int) -> np.ndarray:
+    """``array[index]`` of a zarr array (or an object with one as ``.array``:
+    then of that zarr array), decoded in the calling thread where possible.
+
+    Raises
+    ------
+    StoreError
+        The chunk's file fails its checksum or does not decode (naming it).
+    """
+    plan = _plan(array) if isinstance(array, zarr.Array) else None
+    if plan is None:
+        return np.asarray(array[index])
+    folder, steps, prototype = plan
+    key = array.metadata.encode_chunk_key((int(index),) + (0,) * (array.ndim - 1))
+    path = folder / key
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:  # never written: all fill value, as zarr reads it
+        return np.full(array.shape[1:], array.metadata.fill_value, array.dtype)
+    value = prototype.buffer.from_bytes(data)
+    try:
+        for codec, spec in steps:
+            value = codec._decode_sync(value, spec)
+    except (ValueError, RuntimeError, TypeError) as error:
+        raise StoreError(f"{path}: {error}") from None
+    return _contiguous(value.as_numpy_array()[0])
+
+
+def _contiguous(frame: np.ndarray) -> np.ndarray:
+    """``frame`` C-contiguous, as zarr returns it: a planar chunk (a
+    ``transpose`` codec's channels-first planes) interleaved by
+    ``cv2.merge``, ~4x faster than NumPy's strided copy of 1024x1280x3."""
+    if frame.flags.c_contiguous:
+        return frame
+    planes = np.moveaxis(frame, -1, 0)
+    if frame.ndim == 3 and frame.shape[2] <= 4 and planes.flags.c_contiguous:
+        import cv2
+        return cv2.merge(list(planes)).reshape(frame.shape)
+    return np.ascontiguousarray(frame)

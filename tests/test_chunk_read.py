@@ -1,0 +1,87 @@
+"""read_frame: one frame decoded in the calling thread, against zarr's own read."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from d3dfacs.errors import StoreError
+from d3dfacs.image3d import image3d_array_kwargs, mask_array_kwargs
+from d3dfacs.store.chunk_read import read_frame
+from d3dfacs.store.codecs import default_compressor
+from d3dfacs.transforms._register import _field_kwargs
+
+SHAPE = (24, 40)
+
+
+def _arrays(root):
+    """One array per codec chain the store writes frames with, 3 frames each."""
+    rng = np.random.default_rng(0)
+    rows, cols = SHAPE
+    image3d = dict(image3d_array_kwargs(0.01, SHAPE))
+    image3d.pop("attributes", None)
+    made = {
+        "texture": (zarr.create_array(
+            f"{root}/texture", shape=(3, rows, cols, 3), dtype="uint8", chunks=(1, rows, cols, 3),
+            compressors=default_compressor(np.uint8, ("frame", "v", "u", "rgb"))),
+            rng.integers(0, 256, (3, rows, cols, 3), dtype=np.uint8)),
+        "mask": (zarr.create_array(f"{root}/mask", shape=(3, rows, cols), dtype="bool",
+                                   **mask_array_kwargs(SHAPE)),
+                 rng.random((3, rows, cols)) < 0.6),
+        # planar: the transpose codec, whose decoded planes must come back interleaved
+        "image3d": (zarr.create_array(f"{root}/image3d", shape=(3, rows, cols, 3), **image3d),
+                    rng.integers(-30000, 30000, (3, rows, cols, 3), dtype=np.int16)),
+        "residual": (zarr.create_array(f"{root}/residual", shape=(3, 2, rows, cols), dtype="int16",
+                                       **_field_kwargs((3, 2, rows, cols), {})),
+                     np.where(rng.random((3, 2, rows, cols)) < 0.05,
+                              rng.integers(-500, 500, (3, 2, rows, cols)), 0).astype(np.int16)),
+    }
+    for array, values in made.values():
+        array[...] = values
+    return made
+
+
+def test_read_frame_equals_zarr_for_every_codec_chain(tmp_path):
+    for name, (array, values) in _arrays(tmp_path).items():
+        for i in range(array.shape[0]):
+            frame = read_frame(array, i)
+            assert frame.dtype == array.dtype and frame.shape == array.shape[1:], name
+            assert frame.flags.c_contiguous, name
+            np.testing.assert_array_equal(frame, values[i], err_msg=name)
+            np.testing.assert_array_equal(frame, array[i], err_msg=name)
+
+
+def test_a_chunk_never_written_reads_as_the_fill_value(tmp_path):
+    array = zarr.create_array(f"{tmp_path}/a", shape=(3, 4, 5), dtype="int16",
+                              chunks=(1, 4, 5), fill_value=7)
+    array[1] = np.arange(20, dtype=np.int16).reshape(4, 5)
+    assert not (tmp_path / "a" / "c" / "0").exists()  # zarr wrote frame 1 only
+    np.testing.assert_array_equal(read_frame(array, 0), np.full((4, 5), 7, np.int16))
+    np.testing.assert_array_equal(read_frame(array, 0), array[0])
+    np.testing.assert_array_equal(read_frame(array, 1), array[1])
+
+
+def test_a_corrupted_chunk_is_an_error_naming_its_file(tmp_path):
+    array, _ = _arrays(tmp_path)["texture"]
+    chunk = tmp_path / "texture" / "c" / "1" / "0" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x10  # one flipped bit inside the compressed bytes
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(ValueError):
+        array[1]  # zarr's own read refuses it too (its crc32c codec)
+    with pytest.raises(StoreError, match=str(chunk).replace("+", r"\+") + ".*checksum"):
+        read_frame(array, 1)
+    read_frame(array, 0)  # the other frames still read
+
+
+def test_what_it_does_not_handle_is_read_by_zarr(tmp_path):
+    values = np.arange(4 * 3 * 5, dtype=np.float32).reshape(4, 3, 5)
+    several = zarr.create_array(f"{tmp_path}/b", shape=values.shape, dtype="float32",
+                                chunks=(2, 3, 5))  # two frames a chunk
+    memory = zarr.create_array(zarr.storage.MemoryStore(), shape=values.shape,
+                               dtype="float32", chunks=(1, 3, 5))
+    for array in (several, memory):
+        array[...] = values
+        for i in range(4):
+            np.testing.assert_array_equal(read_frame(array, i), values[i])
+    np.testing.assert_array_equal(read_frame(values, 2), values[2])  # not zarr at all
