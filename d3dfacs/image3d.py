@@ -430,7 +430,7 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
     a chunk the int16 codes are stored as planes (``TransposeCodec``, each
     plane a smooth image) compressed with Blosc-LZ4 and byte shuffle
     (``int16-planar-lz4``): every view of a registration reads its frame's
-    3D image, and this reads ~1.4x faster than bit-shuffled zstd
+    3D image, and this reads ~2.5x faster than bit-shuffled zstd
     (:data:`FIXED_POINT_CODEC`, ``int16-planar-bitshuffle-zstd``, the
     default until the views), which stores ~1.3x smaller, and writes faster
     than either the zstd planes or interleaved codes (``schemas/image3d.md``).

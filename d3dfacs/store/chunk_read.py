@@ -27,6 +27,8 @@ from ..errors import StoreError
 def _plan(array: zarr.Array):
     """``(folder, codecs with specs, fill)`` for a frame-chunked local array,
     or None where zarr must read it."""
+    # Kept on the array object (the Store caches those per path): worked out
+    # once, not per frame. zarr.Array is a frozen dataclass, hence __dict__.
     plan = array.__dict__.get("_d3dfacs_chunk_plan", False)
     if plan is not False:
         return plan
