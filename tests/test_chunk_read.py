@@ -49,6 +49,7 @@ def test_read_frame_equals_zarr_for_every_codec_chain(tmp_path):
             assert frame.flags.c_contiguous, name
             np.testing.assert_array_equal(frame, values[i], err_msg=name)
             np.testing.assert_array_equal(frame, array[i], err_msg=name)
+        np.testing.assert_array_equal(read_frame(array, -1), values[-1], err_msg=name)
 
 
 def test_a_chunk_never_written_reads_as_the_fill_value(tmp_path):
@@ -80,8 +81,13 @@ def test_what_it_does_not_handle_is_read_by_zarr(tmp_path):
                                 chunks=(2, 3, 5))  # two frames a chunk
     memory = zarr.create_array(zarr.storage.MemoryStore(), shape=values.shape,
                                dtype="float32", chunks=(1, 3, 5))
-    for array in (several, memory):
+    sharded = zarr.create_array(f"{tmp_path}/s", shape=values.shape, dtype="float32",
+                                shards=(1, 3, 5), chunks=(1, 3, 5))  # a shard per frame
+    for array in (several, memory, sharded):
         array[...] = values
         for i in range(4):
             np.testing.assert_array_equal(read_frame(array, i), values[i])
+    np.testing.assert_array_equal(read_frame(sharded, -1), values[-1])
+    with pytest.raises(IndexError):
+        read_frame(sharded, 4)
     np.testing.assert_array_equal(read_frame(values, 2), values[2])  # not zarr at all

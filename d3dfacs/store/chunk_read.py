@@ -25,8 +25,8 @@ from ..errors import StoreError
 
 
 def _plan(array: zarr.Array):
-    """``(folder, codecs with specs, fill)`` for a frame-chunked local array,
-    or None where zarr must read it."""
+    """``(folder, (codec, spec) in decoding order, buffer prototype)`` of a
+    frame-chunked local array, or None where zarr must read it."""
     # Kept on the array object (the Store caches those per path): worked out
     # once, not per frame. zarr.Array is a frozen dataclass, hence __dict__.
     plan = array.__dict__.get("_d3dfacs_chunk_plan", False)
@@ -35,11 +35,13 @@ def _plan(array: zarr.Array):
     plan = None
     try:
         from zarr.abc.codec import ArrayArrayCodec, ArrayBytesCodec
+        from zarr.codecs import ShardingCodec
         from zarr.core.buffer import default_buffer_prototype
         meta, store = array.metadata, array.store_path.store
         codecs = tuple(meta.codecs)
         if isinstance(store, zarr.storage.LocalStore) and meta.zarr_format == 3 and \
                 tuple(array.chunks) == (1,) + tuple(array.shape[1:]) and \
+                not any(isinstance(c, ShardingCodec) for c in codecs) and \
                 all(hasattr(c, "_decode_sync") for c in codecs):
             prototype = default_buffer_prototype()
             spec = meta.get_chunk_spec((0,) * array.ndim, array.config, prototype)
@@ -56,8 +58,9 @@ def _plan(array: zarr.Array):
 
 
 def read_frame(array, index: int) -> np.ndarray:
-    """``array[index]`` of a zarr array (or an object with one as ``.array``:
-    then of that zarr array), decoded in the calling thread where possible.
+    """``array[index]`` (``index`` a frame, ``0 <= index < len(array)``),
+    decoded in the calling thread where :mod:`this module <.chunk_read>`
+    applies; any other array (or index) is read by ``array[index]``.
 
     Raises
     ------
@@ -65,7 +68,7 @@ def read_frame(array, index: int) -> np.ndarray:
         The chunk's file fails its checksum or does not decode (naming it).
     """
     plan = _plan(array) if isinstance(array, zarr.Array) else None
-    if plan is None:
+    if plan is None or not 0 <= index < array.shape[0]:
         return np.asarray(array[index])
     folder, steps, prototype = plan
     key = array.metadata.encode_chunk_key((int(index),) + (0,) * (array.ndim - 1))
