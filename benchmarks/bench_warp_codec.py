@@ -13,8 +13,10 @@ stored (a store of the previous layout, or steps run with
   beyond the codec's margin compared clamped), to hold
   ``error_bound_px()`` = 1/16 px;
 - ``residual %``: pixels with a nonzero residual;
-- ``KB/frame``: stored bytes of nodes + residual (zstd-3, bit shuffle: the
-  codec the transforms write).
+- ``KB/frame``: bytes of nodes + residual compressed with blosc-zstd-3 and
+  bit shuffle (the transforms' codec when ``schemas/registration.md``'s
+  table was measured; they now write zstd-1 unshuffled in 1 MiB blocks,
+  which ``bench_views.py``'s "warp_residual codecs" lines measure).
 
     python benchmarks/bench_warp_codec.py STORE [--factors 3,5,7,9,11,15] [--frames 4]
 

@@ -433,7 +433,8 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
     3D image, and this reads ~2.5x faster than bit-shuffled zstd
     (:data:`FIXED_POINT_CODEC`, ``int16-planar-bitshuffle-zstd``, the
     default until the views), which stores ~1.3x smaller, and writes faster
-    than either the zstd planes or interleaved codes (``schemas/image3d.md``).
+    than the zstd planes; interleaved codes would cost ``rasterise``, whose
+    kernel writes planes, a strided copy a frame (``schemas/image3d.md``).
     float32 stays planar (:data:`LOSSLESS_CODEC`).
     With ``precision_mm`` the array's dtype is int16 holding
     ``round((x - offset_mm) / precision_mm)``, with the CF attributes

@@ -60,11 +60,13 @@ CACHE_VIEWS = Param("cache_views", bool, False,
 
 def _field_kwargs(shape, params):
     from zarr.codecs import BloscCodec
-    # Mostly-0 int16 planes, read by every view of every frame: zstd-1 in
-    # 1 MiB blocks, unshuffled (its long runs of 0 are what it compresses):
-    # as small as bit-shuffled and decoded 2-4x faster. blosc-lz4 stores 2-3x
-    # the bytes, which puts lk's 90-frame sequences over 0.5 MB a frame
-    # (bench_views.py prints the codecs; bench_pipeline.py --frames 90 the sizes).
+    # The nodes and the mostly-0 residual planes, read by every view of every
+    # frame: zstd-1 in 1 MiB blocks, unshuffled (the residual's long runs of 0
+    # are what it compresses): 0.9-1.1x the bytes of bit-shuffled zstd-1
+    # (lk's 90-frame sequences 0.34 against 0.30 MB a frame) and read 1.6-3x
+    # faster; blosc-lz4 stores 2-6x the bytes, which put lk's 90-frame
+    # sequences over 0.5 MB a frame (bench_views.py, "warp_residual codecs";
+    # bench_pipeline.py --frames 90).
     return {"chunks": (1,) + tuple(shape[1:]),
             "compressors": [BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle",
                                        typesize=2, blocksize=1 << 20)]}
