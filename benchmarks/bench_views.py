@@ -59,9 +59,36 @@ def _cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def _folder_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
 def _bytes(root: Path, prefixes) -> int:
-    return sum(f.stat().st_size for p in prefixes for f in (root / "zarr" / p).rglob("*")
-               if f.is_file())
+    return sum(_folder_bytes(root / "zarr" / p) for p in prefixes)
+
+
+def _best_ms(read, n: int, passes: int = 3) -> float:
+    """Best of ``passes`` passes' core-ms per call of ``read(i)``, ``i < n``."""
+    best = np.inf
+    for _ in range(passes):
+        started = _cpu()
+        for i in range(n):
+            read(i)
+        best = min(best, (_cpu() - started) * 1e3 / n)
+    return best
+
+
+def _rewritten(path: str, values: np.ndarray, compressors) -> tuple[float, float]:
+    """``values (frame, ...)`` written to a new one-frame-per-chunk array with
+    ``compressors``: its MB per frame, and core-ms to read a frame by
+    ``read_frame`` (as the views read), best of 3 passes."""
+    import zarr
+    from d3dfacs.store.chunk_read import read_frame
+    array = zarr.create_array(path, shape=values.shape, dtype=values.dtype,
+                              chunks=(1,) + values.shape[1:], compressors=compressors)
+    array[...] = values
+    return (_folder_bytes(path) / len(values) / 1e6,
+            _best_ms(lambda i: read_frame(array, i), len(values)))
 
 
 def _run(store, step, params):
@@ -186,17 +213,6 @@ def main(argv=None) -> None:
     _mask_codecs(store, prefixes)
 
 
-def _best_ms(read, n: int, passes: int = 3) -> float:
-    """Best of ``passes`` passes' core-ms per call of ``read(i)``, ``i < n``."""
-    best = np.inf
-    for _ in range(passes):
-        started = _cpu()
-        for i in range(n):
-            read(i)
-        best = min(best, (_cpu() - started) * 1e3 / n)
-    return best
-
-
 def _chunk_reads(store, prefixes) -> None:
     """Each array a view reads per frame, read by zarr (``array[i]``) and by
     :func:`d3dfacs.store.chunk_read.read_frame` (what the views use): core-ms
@@ -218,26 +234,22 @@ def _chunk_reads(store, prefixes) -> None:
 
 
 def _mask_codecs(store, prefixes) -> None:
-    """One sequence's Step-1 masks rewritten with blosc-lz4 unshuffled (the
-    default) and bit-shuffled (the previous default): MB and read core-ms per frame."""
-    import zarr
+    """One sequence's Step-1 masks rewritten with the default codec
+    (``mask_array_kwargs``: blosc-lz4 unshuffled) and bit-shuffled (the
+    previous default): MB and read core-ms per frame."""
     from zarr.codecs import BloscCodec
-    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.image3d import mask_array_kwargs
     from d3dfacs.transforms.views import renderings
     masks = np.asarray(renderings(store, prefixes[0])._sources()["mask"][...])
+    codecs = {"default (lz4)": mask_array_kwargs(masks.shape[1:])["compressors"],
+              "lz4-bitshuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle",
+                                            typesize=1)]}
     print("\nmask codecs (one sequence's Step-1 masks: MB/frame, read ms/frame)")
     with tempfile.TemporaryDirectory() as tmp:
         cells = []
-        for shuffle in ("noshuffle", "bitshuffle"):
-            path = f"{tmp}/{shuffle}"
-            array = zarr.create_array(path, shape=masks.shape, dtype="bool",
-                                      chunks=(1,) + masks.shape[1:],
-                                      compressors=[BloscCodec(cname="lz4", clevel=5,
-                                                              shuffle=shuffle, typesize=1)])
-            array[...] = masks
-            size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-            ms = _best_ms(lambda i: read_frame(array, i), len(masks))
-            cells.append(f"lz4-{shuffle} {size / len(masks) / 1e6:.4f} MB {ms:4.2f} ms")
+        for k, (name, codec) in enumerate(codecs.items()):
+            mb, ms = _rewritten(f"{tmp}/{k}", masks, codec)
+            cells.append(f"{name} {mb:.4f} MB {ms:4.2f} ms")
         print("  " + "   ".join(cells))
 
 
@@ -263,14 +275,8 @@ def _image3d_layouts(store, prefixes) -> None:
             kwargs = dict(encoding_candidates(codes.shape, 0.01)[name])
             kwargs.pop("attributes", None)
             array = zarr.create_array(f"{tmp}/{name}", shape=codes.shape, **kwargs)
-            write = np.inf
-            for _ in range(3):
-                started = _cpu()
-                for i in range(len(codes)):
-                    array[i] = codes[i]
-                write = min(write, (_cpu() - started) * 1e3 / len(codes))
-            size = sum(f.stat().st_size for f in Path(f"{tmp}/{name}").rglob("*")
-                       if f.is_file()) / len(codes) / 1e6
+            write = _best_ms(lambda i: array.__setitem__(i, codes[i]), len(codes))
+            size = _folder_bytes(f"{tmp}/{name}") / len(codes) / 1e6
             read = _best_ms(lambda i: read_frame(array, i), len(codes))
             resampled = _best_ms(lambda i: MaskedResampler(masks[i], planes[i])(
                 read_frame(array, i)), len(codes))
@@ -279,32 +285,27 @@ def _image3d_layouts(store, prefixes) -> None:
 
 
 def _residual_codecs(store, url, steps) -> None:
-    """Each Step-2 method's stored warp residuals rewritten with blosc-zstd-1
-    unshuffled in 1 MiB blocks (the default), bit-shuffled (the previous
-    default) and blosc-lz4 + byte shuffle: MB per frame and the best of 3
-    passes' core-ms to read a frame (by ``read_frame``, as the views read it)."""
-    import zarr
+    """Each Step-2 method's stored warp residuals rewritten with the default
+    codec (``_field_kwargs``: blosc-zstd-1 unshuffled in 1 MiB blocks),
+    bit-shuffled (the previous default) and blosc-lz4 + byte shuffle: MB per
+    frame and the best of 3 passes' core-ms to read a frame (by
+    ``read_frame``, as the views read it)."""
     from zarr.codecs import BloscCodec
-    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.transforms._register import _field_kwargs
     from d3dfacs.transforms.views import renderings
-    zstd = dict(cname="zstd", clevel=1, typesize=2, blocksize=1 << 20)
-    codecs = {"zstd1-1MiB": dict(zstd, shuffle="noshuffle"),
-              "zstd1-bitshuffle-1MiB": dict(zstd, shuffle="bitshuffle"),
-              "lz4-shuffle": dict(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)}
+    codecs = {"default (zstd1-1MiB)": None,
+              "zstd1-bitshuffle-1MiB": [BloscCodec(cname="zstd", clevel=1, typesize=2,
+                                                   blocksize=1 << 20, shuffle="bitshuffle")],
+              "lz4-shuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)]}
     print("\nwarp_residual codecs (MB/frame, read ms/frame)")
     with tempfile.TemporaryDirectory() as tmp:
         for step in steps:
             residual = np.asarray(renderings(store, _prefixes(store, step)[0]).residual[...])
             cells = []
-            for name, codec in codecs.items():
-                path = f"{tmp}/{step}-{name}"
-                array = zarr.create_array(path, shape=residual.shape, dtype="int16",
-                                          chunks=(1,) + residual.shape[1:],
-                                          compressors=[BloscCodec(**codec)])
-                array[...] = residual
-                size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-                best = _best_ms(lambda i: read_frame(array, i), len(residual))
-                cells.append(f"{name} {size / len(residual) / 1e6:.3f} MB {best:4.1f} ms")
+            for k, (name, codec) in enumerate(codecs.items()):
+                codec = codec or _field_kwargs(residual.shape, {})["compressors"]
+                mb, ms = _rewritten(f"{tmp}/{step}-{k}", residual, codec)
+                cells.append(f"{name} {mb:.3f} MB {ms:4.1f} ms")
             print(f"  {step:10s} " + "   ".join(cells))
 
 
@@ -332,12 +333,7 @@ def _decode_ms(store, prefixes) -> None:
     times = {}
     for name, decode in (("kernel", kernel), ("opencv", opencv)):
         decode()
-        best = np.inf
-        for _ in range(10):
-            started = _cpu()
-            decode()
-            best = min(best, (_cpu() - started) * 1e3)
-        times[name] = best
+        times[name] = _best_ms(lambda i: decode(), 1, passes=10)
     difference = max(float(np.abs(a - b).max()) for a, b in zip(kernel(), opencv()))
     print(f"\nwarp decode, one {shape[0]}x{shape[1]} frame: one-pass kernel "
           f"{times['kernel']:.1f} ms, OpenCV {times['opencv']:.1f} ms "
