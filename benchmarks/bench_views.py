@@ -207,10 +207,63 @@ def main(argv=None) -> None:
               f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {opening:9.1f} "
               f"{error:15.4f}", flush=True)
     _decode_ms(store, prefixes)
+    _view_stages(store, prefixes)
     _chunk_reads(store, prefixes)
     _image3d_layouts(store, prefixes)
     _residual_codecs(store, url, [m for m in args.methods.split(",")])
     _mask_codecs(store, prefixes)
+
+
+def _view_stages(store, prefixes) -> None:
+    """Where a 3D image view's time goes: each stage of a frame's read
+    (``views.Renderings``) timed alone over frames 1..n of one sequence,
+    core-ms per frame, best of 3 passes, for register_global's output and the
+    Step-2 output it chains (its compose line: the two warps chained)."""
+    from d3dfacs.registration.warp import MaskedResampler, compose_planes
+    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.transforms.views import renderings
+    composed = renderings(store, prefixes[0])
+    print("\n3D image view stages (core-ms per frame)")
+    for label, views in (("Step 2 (" + composed.frame_warps.prefix.split("/")[-2] + ")",
+                          composed.frame_warps), ("register_global", composed)):
+        warps = views.frame_warps if views is composed else views
+        sources, frames = views._sources(), range(1, views.n_frames)
+        n = len(frames)
+        stored = [(read_frame(warps.field, f), read_frame(warps.residual, f)) for f in frames]
+        planes = [views.planes(f) for f in frames]
+        masks = [read_frame(sources["mask"], f) for f in frames]
+        resamplers = [MaskedResampler(m, p) for m, p in zip(masks, planes)]
+        codes = [read_frame(sources["image3d"].array, f) for f in frames]
+        coded = [r.inside(c) for r, c in zip(resamplers, codes)]
+        scale = np.float32(sources["image3d"].attrs["scale_factor"])
+
+        def to_mm(i):
+            out = np.zeros(resamplers[i].covered.shape + (3,), np.float32)
+            np.multiply(coded[i], scale, out=out[resamplers[i].box])
+
+        stages = {
+            # a Step-2 view decodes the warp, register_global its displacement
+            "warp read": lambda i: (read_frame(warps.field, frames[i]),
+                                    read_frame(warps.residual, frames[i])),
+            "warp decode": lambda i: _decoded(warps, *stored[i], identity=views is warps),
+            "mask read": lambda i: read_frame(sources["mask"], frames[i]),
+            "coverage weights": lambda i: MaskedResampler(masks[i], planes[i]),
+            "codes read": lambda i: read_frame(sources["image3d"].array, frames[i]),
+            "codes resampled": lambda i: resamplers[i].inside(codes[i]),
+            "decoded to mm": to_mm,
+        }
+        if views is composed:
+            moved = [_decoded(warps, *w, identity=False) for w in stored]
+            stages["composition"] = lambda i: compose_planes(moved[i], views.template())
+        cells = [f"{name} {_best_ms(stage, n):.1f}" for name, stage in stages.items()]
+        print(f"  {label:18s} " + "   ".join(cells))
+
+
+def _decoded(views, nodes, residual, identity: bool):
+    """A frame's warp planes decoded from its stored nodes and residual."""
+    from d3dfacs.registration.warp_codec import decode_planes
+    return decode_planes(nodes, residual, (views.rows, views.cols), views.factor,
+                         views.step_px, identity=identity)
 
 
 def _chunk_reads(store, prefixes) -> None:

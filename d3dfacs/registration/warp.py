@@ -260,8 +260,8 @@ class MaskedResampler:
             return cv2.remap(image, x, y, interpolation=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
         # Flipping the sign bit: int16 + 32768 as uint16, the same integers.
-        sign = np.uint16(0x8000)
-        if scratch and image.flags.writeable:
+        sign, in_place = np.uint16(0x8000), scratch and image.flags.writeable
+        if in_place:
             offset = image.view(np.uint16)
             offset ^= sign
         else:
@@ -270,7 +270,7 @@ class MaskedResampler:
             flipped = cv2.remap(offset, x, y, interpolation=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(32768,) * 4)
         finally:
-            if scratch and image.flags.writeable:
+            if in_place:
                 offset ^= sign  # the caller's values back
         flipped ^= sign
         return flipped.view(np.int16)

@@ -310,7 +310,10 @@ class Renderings:
         if stored is None:
             return done["_resampler"](read_frame(source, index))
         # A fixed-point 3D image: resample its int16 codes (the normalised
-        # average is linear) and decode once, in float32, where covered.
+        # average is linear) and decode once, where covered: codes times
+        # scale_factor in float32 straight into the frame, not
+        # FixedPointArray.decode's float64 division into a new array (~2 ms
+        # more a frame for values within 1 ulp of these).
         resampler, codes = done["_resampler"], read_frame(stored, index)
         out = np.zeros(resampler.covered.shape + codes.shape[2:], np.float32)
         if resampler.box is None:
