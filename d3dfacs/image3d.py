@@ -19,7 +19,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .errors import ParameterError
-from .raster import (DEGENERATE_AREA_PX2, fixed_point_int16, from_fixed_point_int16,
+from .raster import (DEGENERATE_AREA_PX2, FIXED_POINT_MAX_CODE, fixed_point_fill,
+                     fixed_point_fits, fixed_point_int16, from_fixed_point_int16,
                      rasterise_fixed_point, rasterise_interpolate, uv_to_px)
 
 #: The default storage precision of 3D images (mm per int16 step).
@@ -30,7 +31,7 @@ DEFAULT_PRECISION_MM = 0.01
 DEFAULT_ENCODING = "int16-planar-lz4"
 LOSSLESS_ENCODING = "float32-planar-lz4"
 
-_INT16_MAX = 32767
+_INT16_MAX = FIXED_POINT_MAX_CODE
 
 
 @dataclass(frozen=True)
@@ -175,7 +176,9 @@ class FixedPointImage3D:
     ----------
     codes : (rows, cols, 3) int16
         ``round((xyz_mm - offset_mm) / precision_mm)``, the stored values of
-        :func:`image3d_array_kwargs`; uncovered pixels hold the code of 0 mm.
+        :func:`image3d_array_kwargs`; uncovered pixels hold the code of 0 mm
+        (of ``offset_mm`` when 0 mm is outside the range:
+        :func:`d3dfacs.raster.fixed_point_fill`).
     mask, n_degenerate_faces, n_flipped_faces, coverage
         As in :class:`Image3D`.
     """
@@ -228,7 +231,7 @@ def mesh_to_image3d_fixed_point(vertices_mm: np.ndarray, uvs: np.ndarray, faces_
     if not precision_mm or not precision_mm > 0:
         raise ParameterError(f"precision_mm must be > 0, got {precision_mm!r}")
     vertices_mm, uvs, faces_v, faces_vt = _mesh_arrays(vertices_mm, uvs, faces_v, faces_vt)
-    if _fits_fixed_point(vertices_mm, precision_mm, offset_mm):
+    if fixed_point_fits(vertices_mm, offset_mm, 1.0 / precision_mm):
         points_px = uv_to_px(uvs, shape)
         codes, mask, n_ccw, n_cw = rasterise_fixed_point(
             points_px, faces_vt, faces_v, vertices_mm, shape, offset_mm, 1.0 / precision_mm,
@@ -241,29 +244,34 @@ def mesh_to_image3d_fixed_point(vertices_mm: np.ndarray, uvs: np.ndarray, faces_
     # Near or past the edge of the range: the float path, so that
     # check_image3d_range decides and words the error exactly as before.
     image = mesh_to_image3d(vertices_mm, uvs, faces_v, faces_vt, shape)
-    check_image3d_range(image.xyz_mm, precision_mm, offset_mm, source=source)
+    # Uncovered pixels are tested and encoded as the offset, then given the
+    # fill: 0 mm may lie outside an offset array's range.
+    covered = np.where(image.mask[..., None], image.xyz_mm, np.float32(offset_mm))
+    check_image3d_range(covered, precision_mm, offset_mm, source=source)
+    codes = fixed_point_int16(covered, offset_mm, 1.0 / precision_mm, source=source)
+    codes[~image.mask] = fixed_point_fill(offset_mm, 1.0 / precision_mm)
     return FixedPointImage3D(
-        codes=fixed_point_int16(image.xyz_mm, offset_mm, 1.0 / precision_mm), mask=image.mask,
+        codes=codes, mask=image.mask,
         n_degenerate_faces=image.n_degenerate_faces, n_flipped_faces=image.n_flipped_faces,
         coverage=image.coverage)
 
 
-def _fits_fixed_point(vertices_mm: np.ndarray, precision_mm: float, offset_mm: float) -> bool:
-    """Whether every interpolated value and the fill of 0 mm are surely storable.
+def fixed_point_offset_mm(lo_mm: float, hi_mm: float,
+                          precision_mm: float = DEFAULT_PRECISION_MM) -> float:
+    """The ``offset_mm`` of an array whose values lie in ``[lo_mm, hi_mm]``.
 
-    Interpolated values lie between their corners' (barycentric weights
-    are >= -1e-9 and sum to 1), so finite vertices within ``limit - one
-    step`` of the offset keep every value at least half a step inside the
-    int16 range, whatever the float rounding.
+    0 when the values fit around the origin (every synthetic and centred
+    scan: their stored codes are those of earlier stores), else the
+    middle of the values rounded to whole mm, so that a scan whose
+    coordinates sit far from the scanner's origin (a real capture rig's
+    frame) still fits the +-32767 steps. Values wider than the whole range
+    fit nowhere; the write then names the first that does not.
     """
     safe_mm = (_INT16_MAX - 1) * precision_mm
-    if abs(offset_mm) > safe_mm:  # uncovered pixels store 0 mm
-        return False
-    if not vertices_mm.size:
-        return True
-    lo, hi = vertices_mm.min(), vertices_mm.max()
-    # NaN fails both comparisons.
-    return bool(float(hi) - offset_mm <= safe_mm and offset_mm - float(lo) <= safe_mm)
+    if not (np.isfinite(lo_mm) and np.isfinite(hi_mm)) or (-safe_mm <= lo_mm
+                                                           and hi_mm <= safe_mm):
+        return 0.0
+    return float(np.round((lo_mm + hi_mm) / 2))
 
 
 def meshes_to_image3d(meshes: Iterable[Sequence[np.ndarray]], shape: tuple[int, int],
@@ -358,8 +366,10 @@ def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT
                         offset_mm: float = 0.0, *, source: str = "xyz_mm") -> None:
     """Raise unless every value fits the int16 fixed-point encoding.
 
-    ``numcodecs.FixedScaleOffset`` casts with NumPy, which wraps silently
-    (400 mm would read back as -255.36 mm), so writers must call this first.
+    ``numcodecs.FixedScaleOffset`` casts with NumPy, whose result out of
+    range is undefined (it wrapped 400 mm to -255.36 mm on one machine);
+    :func:`d3dfacs.raster.fixed_point_int16` refuses such values itself, and
+    this tests a whole image before any of it is encoded.
 
     Parameters
     ----------
@@ -448,8 +458,9 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
     precision_mm : float or None
         Step of the fixed-point encoding; the storable range is
         ``offset_mm +- 32767 * precision_mm`` (+-327.67 mm at 0.01 mm).
-        Values outside it would wrap silently, so check data with
-        :func:`check_image3d_range` before writing.
+        A write through :func:`fixed_point_view` refuses values outside it
+        (:class:`d3dfacs.raster.FixedPointRangeError`), before anything is
+        written; :func:`check_image3d_range` tests data beforehand.
     shape : (rows, cols) or (frames, rows, cols, 3)
         Frame size, or the whole array's shape.
     offset_mm : float
@@ -598,9 +609,12 @@ class FixedPointArray:
         return from_fixed_point_int16(stored, self.scale, self.offset)
 
     def encode(self, xyz_mm) -> np.ndarray:
-        # round((x - offset) * scale) in float32, as NumPy computes it, fused
-        # into one pass (d3dfacs.raster.fixed_point_int16: bit-identical).
-        return fixed_point_int16(np.asarray(xyz_mm, dtype=np.float32), self.offset, self.scale)
+        """The int16 codes of ``xyz_mm`` (float32 arithmetic, as NumPy's; fused
+        into one pass by :func:`d3dfacs.raster.fixed_point_int16`, which
+        refuses, naming this array, any value outside ``offset +- 32767``
+        steps: a cast would give a machine-dependent code)."""
+        return fixed_point_int16(np.asarray(xyz_mm, dtype=np.float32), self.offset, self.scale,
+                                 source=_array_name(self.array))
 
     def __getitem__(self, key):
         return self.decode(self.array[key])
@@ -618,6 +632,11 @@ class FixedPointArray:
     def __array__(self, dtype=None, copy=None):
         data = self[...]
         return data if dtype is None else data.astype(dtype)
+
+
+def _array_name(array) -> str:
+    """Where a zarr array lives (its store URL and path), for messages."""
+    return str(getattr(array, "store_path", "") or getattr(array, "path", "") or "array")
 
 
 def fixed_point_view(array):

@@ -182,35 +182,84 @@ def _interpolate(face_index, barycentric, faces, attributes, fill, out):
                                 + wc * attributes[c, k])
 
 
+#: The largest code magnitude a fixed-point write stores. The range is
+#: symmetric, ``offset +- 32767 * step``: -32768 is never written, so that it
+#: stays free as a missing-value code.
+FIXED_POINT_MAX_CODE = 32767
+
+
 @numba.njit(cache=True, nogil=True)
 def _fixed_point(values, offset, scale, out):
+    # The range is tested on the rounded float before the cast: converting
+    # a float outside int16 (or NaN) is undefined behaviour (LLVM's fptosi;
+    # C and NumPy alike), and its result differs between CPUs.
     for i in range(values.shape[0]):
-        out[i] = np.int16(np.rint((values[i] - offset) * scale))
+        q = np.rint((values[i] - offset) * scale)
+        if not (q >= -32767.0 and q <= 32767.0):
+            return i
+        out[i] = np.int16(q)
+    return -1
 
 
-def fixed_point_int16(values: np.ndarray, offset: float, scale: float) -> np.ndarray:
+def fixed_point_range_mm(offset: float, scale: float) -> tuple[float, float]:
+    """The storable values ``offset +- 32767 / scale`` of a fixed-point encoding."""
+    half = FIXED_POINT_MAX_CODE / float(scale)
+    return float(offset) - half, float(offset) + half
+
+
+class FixedPointRangeError(ParameterError):
+    """A value a fixed-point write cannot store; nothing was written."""
+
+
+def fixed_point_range_error(source: str, where, value, offset: float,
+                            scale: float) -> FixedPointRangeError:
+    """The one-line error for ``source[where] = value`` outside the range."""
+    lo, hi = fixed_point_range_mm(offset, scale)
+    return FixedPointRangeError(
+        f"{source}{list(where)} = {float(value)!r} is outside the storable range "
+        f"[{lo:.2f}, {hi:.2f}] (offset {float(offset):g} +- {FIXED_POINT_MAX_CODE} x "
+        f"{1.0 / float(scale):g}); nothing was written: store with a larger step or an "
+        f"offset near the data")
+
+
+def fixed_point_int16(values: np.ndarray, offset: float, scale: float, *,
+                      source: str = "values") -> np.ndarray:
     """``round_half_even((values - offset) * scale)`` as int16, in one pass.
 
     Bit-identical to NumPy's ``np.around((v - offset) * scale).astype(int16)``
     on a float32 array with Python-float ``offset``/``scale`` (NumPy does
     that arithmetic in float32, so this does too), without its three
     temporaries: at 1024x1280x3 it is the difference between ~45 ms and a
-    few ms per frame. Values must already fit int16 (callers check with
-    :func:`d3dfacs.image3d.check_image3d_range`).
+    few ms per frame, for every value whose code is within
+    +-:data:`FIXED_POINT_MAX_CODE`. Any other value (or NaN) is refused: a
+    cast would give an undefined, machine-dependent code.
 
     Parameters
     ----------
     values : float32 array, any shape
     offset, scale : float
         Stored integer = round((value - offset) * scale).
+    source : str
+        Name of the array, for the error message.
 
     Returns
     -------
     int16 array of ``values``' shape.
+
+    Raises
+    ------
+    FixedPointRangeError
+        (a ``ParameterError``) naming the first value outside
+        :func:`fixed_point_range_mm` (or not finite), its index and the range.
     """
     values = np.ascontiguousarray(values, dtype=np.float32)
     out = np.empty(values.shape, dtype=np.int16)
-    _fixed_point(values.reshape(-1), np.float32(offset), np.float32(scale), out.reshape(-1))
+    bad = _fixed_point(values.reshape(-1), np.float32(offset), np.float32(scale),
+                       out.reshape(-1))
+    if bad >= 0:
+        where = np.unravel_index(int(bad), values.shape) if values.ndim else ()
+        raise fixed_point_range_error(source, [int(i) for i in where],
+                                      values.reshape(-1)[bad], offset, scale)
     return out
 
 
@@ -388,6 +437,8 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     shape : (height, width)
     offset, scale : float
         Stored integer = round((value - offset) * scale), in float32.
+        Every row of ``xyz`` must pass :func:`fixed_point_fits`, else
+        :class:`FixedPointRangeError` is raised before anything is written.
     codes : (height, width, 3) int16 array, optional
         A ``codes`` this function returned, reused for the output (filled
         first), to save allocating and faulting in a fresh image per frame.
@@ -397,7 +448,7 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     Returns
     -------
     codes : (height, width, 3) int16
-        Uncovered pixels hold the code of 0.0. A view of x, y, z planes
+        Uncovered pixels hold :func:`fixed_point_fill`. A view of x, y, z planes
         (``codes.transpose(2, 0, 1)`` is C-contiguous), the order of the
         stored chunks (:func:`d3dfacs.image3d.image3d_array_kwargs`), so
         that zarr writes ``codes[None]`` as a whole chunk without a
@@ -419,8 +470,14 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     if faces_xyz.shape != faces.shape:
         raise ParameterError(f"faces_xyz has shape {faces_xyz.shape} but faces has "
                              f"shape {faces.shape}; they must describe the same triangles")
+    if not fixed_point_fits(xyz, offset, scale):
+        # The kernel casts without a test (it runs per pixel), so a value
+        # outside the range would be undefined behaviour, not an error.
+        bad = ~(np.abs(xyz.astype(np.float64) - offset) <= (FIXED_POINT_MAX_CODE - 1) / scale)
+        row = int(np.argmax(bad.any(axis=1)))
+        raise fixed_point_range_error("xyz", [row], xyz[row][bad[row]][0], offset, scale)
     offset32, scale32 = np.float32(offset), np.float32(scale)
-    fill = _code_of_zero(offset32, scale32)
+    fill = fixed_point_fill(offset, scale)
     planes = _reuse(None if codes is None else codes.transpose(2, 0, 1), (3, height, width),
                     np.int16, fill)
     mask = _reuse(mask, (height, width), np.bool_, False)
@@ -429,9 +486,28 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     return planes.transpose(1, 2, 0), mask, int(n_ccw), int(n_cw)
 
 
-def _code_of_zero(offset: np.float32, scale: np.float32) -> np.int16:
-    """The code of 0.0 (the fill of uncovered pixels), as _fixed_point makes it."""
-    return np.int16(np.rint((np.float32(0.0) - offset) * scale))
+def fixed_point_fill(offset: float, scale: float) -> np.int16:
+    """The code of uncovered pixels: that of 0.0 mm, as :func:`fixed_point_int16`
+    makes it, or 0 (the offset itself) when 0.0 lies outside the range, as
+    it does for an array centred far from the origin (the mask, not the
+    fill, says which pixels are covered)."""
+    code = np.rint((np.float32(0.0) - np.float32(offset)) * np.float32(scale))
+    return np.int16(code) if abs(code) <= FIXED_POINT_MAX_CODE else np.int16(0)
+
+
+def fixed_point_fits(xyz: np.ndarray, offset: float, scale: float) -> bool:
+    """Whether every value interpolated between rows of ``xyz`` surely encodes.
+
+    Interpolated values lie between their corners' (barycentric weights
+    are >= -1e-9 and sum to 1), so finite values within one step less than
+    the range keep every interpolated value at least half a step inside
+    it, whatever the float rounding. NaN fails both comparisons.
+    """
+    if not xyz.size:
+        return True
+    safe = (FIXED_POINT_MAX_CODE - 1) / float(scale)
+    lo, hi = float(xyz.min()), float(xyz.max())
+    return bool(hi - offset <= safe and offset - lo <= safe)
 
 
 def _reuse(buffer, shape, dtype, fill) -> np.ndarray:

@@ -374,13 +374,18 @@ def test_mask_kwargs_round_trip(tmp_path):
 
 
 def test_fixed_point_is_bit_identical_to_numcodecs_and_uses_only_spec_codecs(tmp_path):
-    """The int16 + CF-attribute encoding reads back exactly what numcodecs'
+    """Inside the storable range (``offset +- 32767`` steps) the int16 +
+    CF-attribute encoding reads back exactly what numcodecs'
     FixedScaleOffset (the codec earlier stores used) reads back, and its
-    metadata names only Zarr v3 specification codecs."""
+    metadata names only Zarr v3 specification codecs. Outside it a write is
+    refused before anything is stored: the cast would be undefined
+    behaviour, its code different from one machine to the next."""
     from numcodecs import FixedScaleOffset
-    frames = stored_face_frames((32, 40))
-    frames[0, 3, 4] = [-327.0, 0.004999, 327.66]
+    from d3dfacs.raster import FixedPointRangeError
     for offset in (0.0, 12.5):
+        frames = stored_face_frames((32, 40))
+        # The two ends of the range and a value between two steps.
+        frames[0, 3, 4] = [offset - 327.67, 0.004999, offset + 327.66]
         codec = FixedScaleOffset(offset=offset, scale=1.0 / 0.01, dtype="<f4", astype="<i2")
         expected = codec.decode(codec.encode(frames)).reshape(frames.shape)
         array = fixed_point_view(zarr.create_array(
@@ -392,3 +397,11 @@ def test_fixed_point_is_bit_identical_to_numcodecs_and_uses_only_spec_codecs(tmp
         assert {c["name"] for c in meta["codecs"]} <= {"transpose", "bytes", "blosc"}
         assert meta["attributes"]["scale_factor"] == 0.01
         assert meta["attributes"]["add_offset"] == offset
+        # -327.0 mm at offset 12.5 is code -33950 (the value of the failing
+        # test at 7ddda64); 0.5 steps past either end; NaN.
+        for bad in (-327.0 if offset else -327.68, offset + 327.68, np.nan):
+            planted = frames.copy()
+            planted[1, 5, 6, 2] = bad
+            with pytest.raises(FixedPointRangeError, match=r"o%s\[1, 5, 6, 2\]" % offset):
+                array[:] = planted
+            np.testing.assert_array_equal(array[:], expected)  # nothing written

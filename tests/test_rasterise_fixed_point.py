@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.image3d import (_fits_fixed_point, check_image3d_range, image3d_error_bound_mm,
+from d3dfacs.image3d import (check_image3d_range, fixed_point_offset_mm, image3d_error_bound_mm,
                              mesh_to_image3d, mesh_to_image3d_fixed_point)
-from d3dfacs.raster import fixed_point_int16
+from d3dfacs.raster import (FixedPointRangeError, fixed_point_fits, fixed_point_int16,
+                            rasterise_fixed_point, uv_to_px)
 
 from test_image3d import face_surface, grid_faces, jittered_uvs
 
@@ -107,7 +108,7 @@ def test_codes_are_bit_identical_to_the_float_path(precision_mm, offset_mm, raw_
         vertices, uvs = vertices.astype(np.float32), uvs.astype(np.float32)
         faces_v, faces_vt = faces_v.astype(np.int32), faces_vt.astype(np.int32)
     # The fused kernel's case, not the float path it falls back to.
-    assert _fits_fixed_point(vertices, precision_mm, offset_mm)
+    assert fixed_point_fits(vertices, offset_mm, 1 / precision_mm)
     image, codes = float_path(vertices, uvs, faces_v, faces_vt, shape, precision_mm, offset_mm)
     result = mesh_to_image3d_fixed_point(vertices, uvs, faces_v, faces_vt, shape, precision_mm,
                                          offset_mm)
@@ -142,7 +143,7 @@ def test_values_at_the_edge_of_the_range_take_the_float_path():
     edge = vertices.copy()
     edge[:, :2] = [327.665, -327.665]
     edge = np.concatenate([edge, [[np.nan, 0, 0]]])
-    assert not _fits_fixed_point(edge, 0.01, 0.0)
+    assert not fixed_point_fits(edge, 0.0, 100.0)
     result = mesh_to_image3d_fixed_point(edge, uvs, faces_v, faces_vt, shape, 0.01)
     np.testing.assert_array_equal(result.codes, float_path(edge, uvs, faces_v, faces_vt,
                                                            shape, 0.01)[1])
@@ -165,11 +166,51 @@ def test_unstorable_values_raise_as_the_range_check_does(bad):
     assert str(got.value) == str(expected.value)
 
 
-def test_offset_outside_the_range_keeps_the_range_error():
-    # Uncovered pixels store 0 mm, which an offset of 400 mm cannot hold.
+def test_a_scan_far_from_the_origin_is_stored_around_its_own_offset():
+    """A scan 400 mm from the origin (a capture rig's frame) does not fit
+    around 0, fits around the offset chosen from its data, and reads back
+    within the bound; uncovered pixels then hold the offset (0 mm is not
+    storable), and the mask says which they are."""
     shape = (40, 52)
     vertices, uvs, faces_v, faces_vt = seamed_folded_mesh()
+    far = vertices + 400.0
     with pytest.raises(ParameterError, match="storable range"):
-        mesh_to_image3d_fixed_point(vertices + 400, uvs, faces_v, faces_vt, shape, 0.01, 400.0)
+        mesh_to_image3d_fixed_point(far, uvs, faces_v, faces_vt, shape, 0.01, 0.0)
+    offset = fixed_point_offset_mm(float(far.min()), float(far.max()), 0.01)
+    assert offset == np.round((far.min() + far.max()) / 2) and offset != 0
+    assert fixed_point_offset_mm(float(vertices.min()), float(vertices.max()), 0.01) == 0.0
+    result = mesh_to_image3d_fixed_point(far, uvs, faces_v, faces_vt, shape, 0.01, offset)
+    truth = mesh_to_image3d(far, uvs, faces_v, faces_vt, shape)
+    np.testing.assert_array_equal(result.mask, truth.mask)
+    decoded = result.codes * np.float64(0.01) + offset
+    assert np.abs(decoded[truth.mask] - truth.xyz_mm[truth.mask]).max() <= \
+        image3d_error_bound_mm(0.01, float(np.abs(far).max()))
+    assert (result.codes[~truth.mask] == 0).all()
     with pytest.raises(ParameterError, match="precision_mm"):
         mesh_to_image3d_fixed_point(vertices, uvs, faces_v, faces_vt, shape, 0.0)
+
+
+@pytest.mark.parametrize("value", [-327.0, 340.5, np.nan, np.inf])
+def test_the_fused_encoder_refuses_values_without_a_code(value):
+    """-327 mm at offset 12.5 is code -33950, outside int16: the cast was
+    undefined behaviour (NumPy wrapped it to 328.36 mm, numba gave -315.18
+    on one CPU); now it is a one-line error naming array, index and range."""
+    values = np.zeros((2, 3, 4), np.float32)
+    values[1, 2, 3] = value
+    with pytest.raises(FixedPointRangeError) as error:
+        fixed_point_int16(values, 12.5, 100.0, source="frames")
+    message = str(error.value)
+    assert "\n" not in message and "frames[1, 2, 3]" in message
+    assert "[-315.17, 340.17]" in message
+
+
+def test_the_rasteriser_refuses_vertices_without_a_code_before_writing():
+    shape = (20, 24)
+    vertices, uvs, faces_v, faces_vt = seamed_folded_mesh()
+    codes = np.full(shape + (3,), 7, np.int16)
+    codes_before = codes.copy()
+    bad = vertices.copy()
+    bad[5, 2] = -340.0
+    with pytest.raises(FixedPointRangeError, match=r"xyz\[5\] = -340.0"):
+        rasterise_fixed_point(uv_to_px(uvs, shape), faces_vt, faces_v, bad, shape, 0.0, 100.0)
+    np.testing.assert_array_equal(codes, codes_before)

@@ -13,6 +13,7 @@ import pytest
 from scipy import ndimage
 
 from d3dfacs.errors import ParameterError
+from d3dfacs.raster import FixedPointRangeError
 from d3dfacs.registration import warp_codec as wc
 from d3dfacs.transforms.views import (RENDERINGS, WARP_FIELD, Renderings, open_output,
                                       view_names)
@@ -345,3 +346,20 @@ def test_nearest_covered_vertex_is_the_brute_force_nearest():
     assert covered[near].all()
     with pytest.raises(ParameterError):
         nearest_covered_vertices(grid_px, step, np.zeros(len(grid_px), bool), (120, 96))
+
+
+def test_codec_refuses_displacements_without_an_int16_code():
+    """A displacement past +-2047 px (32767 steps of 1/16 px) has no code:
+    casting it would be undefined behaviour. A 2100-px-wide frame whose
+    every pixel maps to its last column needs ~2099 px; the error is one
+    line naming the array and the range. NaN, which passes a ``max() >
+    limit`` test, is refused by the encoder's last guard too."""
+    rows, cols = 3, 2100
+    warp = np.stack(np.broadcast_arrays(np.float32(cols - 1),
+                                        np.arange(rows, dtype=np.float32)[:, None]
+                                        + np.zeros((1, cols), np.float32)), -1)
+    with pytest.raises(FixedPointRangeError) as error:
+        wc.encode_warp(warp, 7)
+    assert "\n" not in str(error.value) and "+-2047.94 px" in str(error.value)
+    with pytest.raises(FixedPointRangeError, match=r"residual\[0, 1\] = nan"):
+        wc._codes(np.array([[0.0, np.nan]], np.float32), wc.DEFAULT_STEP_PX, "residual")

@@ -33,6 +33,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import ParameterError
+from ..raster import FixedPointRangeError
 
 #: Node spacing, px (odd, as the first layout's ``cv2.resize`` decoding needed).
 DEFAULT_FACTOR = 9
@@ -123,10 +124,18 @@ def _identity_added(field: np.ndarray, sign: float = 1.0) -> np.ndarray:
 
 
 def _codes(values: np.ndarray, step_px: float, label: str) -> np.ndarray:
+    """int16 codes of ``values`` (px) in steps of ``step_px``, or a one-line
+    error naming the first value that has none: ``rint(NaN)`` passes a
+    ``max() > limit`` test, and casting it, or anything past int16, is
+    undefined behaviour (the code would depend on the machine)."""
     codes = np.rint(values / np.float32(step_px))
-    if np.abs(codes).max(initial=0) > _INT16_MAX:
-        raise ParameterError(f"warp encoding: {label} exceeds int16 at {step_px} px steps "
-                             f"(|d| > {_INT16_MAX * step_px:.0f} px)")
+    ok = np.abs(codes) <= _INT16_MAX  # False for NaN
+    if not ok.all():
+        where = tuple(int(i) for i in np.unravel_index(int(np.argmin(ok)), ok.shape))
+        raise FixedPointRangeError(
+            f"warp encoding: {label}{list(where)} = {float(values[where])!r} px is outside "
+            f"the storable range +-{_INT16_MAX * step_px:g} px ({_INT16_MAX} steps of "
+            f"{step_px} px); nothing was written")
     return codes.astype(np.int16)
 
 
@@ -164,13 +173,13 @@ def encode_warp(warp: np.ndarray, factor: int = DEFAULT_FACTOR,
     for k, n in enumerate((cols, rows)):
         np.clip(warp[..., k], -MARGIN_PX, n - 1 + MARGIN_PX, out=clamped[..., k])
     displacement = _identity_added(clamped, -1.0)
-    nodes = _codes(fit_nodes(displacement, factor), step_px, "a node")
+    nodes = _codes(fit_nodes(displacement, factor), step_px, "nodes")
     # The residual is what the decoder itself misses: encoding and decoding
     # share one interpolation.
     coarse = decode_planes(nodes, None, (rows, cols), factor, step_px, identity=False)
     missed = displacement - np.stack(coarse, axis=-1)
     missed[np.abs(missed) <= tolerance_px] = 0.0
-    return nodes, _codes(np.moveaxis(missed, -1, 0), step_px, "a residual")
+    return nodes, _codes(np.moveaxis(missed, -1, 0), step_px, "residual")
 
 
 def decode_warp(nodes: np.ndarray, residual: np.ndarray | None, shape: tuple[int, int],

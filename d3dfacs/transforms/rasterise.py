@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import (FixedPointArray, check_image3d_range, image3d_array_kwargs,
+from ..image3d import (FixedPointArray, check_image3d_range, fixed_point_attrs,
+                       fixed_point_offset_mm, image3d_array_kwargs,
                        mask_array_kwargs, mesh_to_image3d, mesh_to_image3d_fixed_point)
 from .base import RAW_STEP, OutputSpec, Param, Transform
 
@@ -55,6 +56,15 @@ class _RaggedMeshes:
     def __call__(self, index: int):
         return tuple(self._rows(name, index) for name in self._ROWS)
 
+    def bounds_mm(self) -> tuple[float, float]:
+        """The smallest and largest vertex coordinate of every frame, mm
+        (one read of the sequence's vertices; inf, -inf when it has none)."""
+        offsets = self.offsets["vertex_offsets"]
+        vertices = self.arrays["vertices_mm"][int(offsets[0]):int(offsets[-1])]
+        if not vertices.size:
+            return np.inf, -np.inf
+        return float(vertices.min()), float(vertices.max())
+
 
 def _frame_mesh(inputs, index: int):
     """Frame ``index``'s mesh (one frame; :class:`_RaggedMeshes` for many)."""
@@ -65,6 +75,20 @@ def _image3d_kwargs(shape, params):
     return image3d_array_kwargs(precision_mm=params["precision_mm"] or None, shape=shape)
 
 
+def _offset_attrs(meshes: _RaggedMeshes, params) -> dict:
+    """The fixed-point image's ``add_offset`` chosen from the sequence's own
+    coordinates (:func:`fixed_point_offset_mm`: 0 for centred scans, whose
+    codes are those of earlier stores; the middle of the data for scans far
+    from the origin), as ``outputs.create`` overrides; none for float32."""
+    precision_mm = params["precision_mm"] or None
+    if precision_mm is None:
+        return {}
+    offset_mm = fixed_point_offset_mm(*meshes.bounds_mm(), precision_mm)
+    if offset_mm == 0.0:
+        return {}
+    return {"attributes": fixed_point_attrs(precision_mm, offset_mm)}
+
+
 def _mask_kwargs(shape, params):
     return mask_array_kwargs(shape[1:3])
 
@@ -73,12 +97,13 @@ class Rasterise(Transform):
     def compute(self, inputs, outputs, params):
         texture = inputs.array(RAW_STEP, "texture")
         n_frames, rows, cols = texture.shape[:3]
-        image3d = outputs.create("image3d", (n_frames, rows, cols, 3))
+        meshes = _RaggedMeshes(inputs)
+        image3d = outputs.create("image3d", (n_frames, rows, cols, 3),
+                                 **_offset_attrs(meshes, params))
         mask = outputs.create("mask", (n_frames, rows, cols))
         degenerate = np.zeros(n_frames, np.int32)
         flipped = np.zeros(n_frames, np.int32)
         coverage = np.zeros(n_frames, np.float32)
-        meshes = _RaggedMeshes(inputs)
         result = None
         for index in range(n_frames):
             source = f"{inputs.sequence['sequence_id']} frame {index} xyz_mm"
