@@ -54,10 +54,15 @@ def vertex_uvs(n_vertices: int, faces_v: np.ndarray, faces_vt: np.ndarray | None
 
 
 def texture_colours(texture: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """(n, 3) uint8: the texture pixel whose centre is nearest each UV."""
+    """(n, 3) uint8: the texture pixel whose centre is nearest each UV; a UV
+    off the image takes the nearest edge pixel, a non-finite one pixel
+    [0, 0]. Clipped as floats before the cast, which is undefined for a
+    float past int64 (a finite ``vt`` of 1e20 is valid OBJ)."""
     rows, cols = texture.shape[:2]
-    px = np.rint(uv_to_px(np.asarray(uvs, dtype=np.float64), (rows, cols))).astype(np.int64)
-    return texture[np.clip(px[:, 1], 0, rows - 1), np.clip(px[:, 0], 0, cols - 1)]
+    px = np.nan_to_num(uv_to_px(np.asarray(uvs, dtype=np.float64), (rows, cols)),
+                       nan=0.0, posinf=np.inf, neginf=-np.inf)
+    px = np.rint(np.clip(px, 0.0, [cols - 1.0, rows - 1.0])).astype(np.int64)
+    return texture[px[:, 1], px[:, 0]]
 
 
 def _write_png(path: str, rgb: np.ndarray) -> None:

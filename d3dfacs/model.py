@@ -1049,4 +1049,6 @@ def model_texture_image(model: MorphableModel, b_I: np.ndarray | None = None) ->
         image = model.texture.mean.reshape(model.texture_shape)
     else:
         image = model.reconstruct_texture(np.asarray(b_I, np.float64))
+    if not np.isfinite(image).all():  # clip keeps NaN, and its uint8 cast is undefined
+        raise ParameterError("model_texture_image: b_I or the model's texture is not finite")
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)

@@ -36,12 +36,13 @@ def _setup(points, faces, f, height, width):
     # Written so that NaN or infinite corners also fail the test.
     ok = abs(area) > DEGENERATE_AREA_PX2 and abs(area) < np.inf
     inv_area = 1.0 / area if ok else 0.0
-    # Clip in floating point before converting, so huge coordinates cannot
-    # overflow the integer conversion.
-    x0 = int(np.ceil(max(min(ax, bx, cx), 0.0))) if ok else 0
-    x1 = int(np.floor(min(max(ax, bx, cx), width - 1.0))) if ok else -1
-    y0 = int(np.ceil(max(min(ay, by, cy), 0.0))) if ok else 0
-    y1 = int(np.floor(min(max(ay, by, cy), height - 1.0))) if ok else -1
+    # Clip both ends in floating point before converting: a float beyond
+    # the integer range converts to an undefined value (LLVM's fptosi), so a
+    # face far off the image must become an empty box, not a wrapped one.
+    x0 = int(np.ceil(min(max(min(ax, bx, cx), 0.0), float(width)))) if ok else 0
+    x1 = int(np.floor(max(min(max(ax, bx, cx), width - 1.0), -1.0))) if ok else -1
+    y0 = int(np.ceil(min(max(min(ay, by, cy), 0.0), float(height)))) if ok else 0
+    y1 = int(np.floor(max(min(max(ay, by, cy), height - 1.0), -1.0))) if ok else -1
     return ok, ax, ay, bx, by, cx, cy, inv_area, x0, x1, y0, y1
 
 

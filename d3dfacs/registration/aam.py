@@ -155,8 +155,14 @@ class FitResult:
 @numba.njit(cache=True, nogil=True)
 def _bilinear(image, points, out):
     # image (H, W, C) float32; points (m, 2) (x, y); clamps to the border.
+    # A non-finite point (a diverged pose) samples NaN: min/max keep NaN,
+    # and int(NaN) is undefined (it read past the image on x86).
     height, width, channels = image.shape
     for i in range(points.shape[0]):
+        if not (np.isfinite(points[i, 0]) and np.isfinite(points[i, 1])):
+            for k in range(channels):
+                out[i, k] = np.nan
+            continue
         x = min(max(points[i, 0], 0.0), width - 1.0)
         y = min(max(points[i, 1], 0.0), height - 1.0)
         x0 = min(int(x), width - 2) if width > 1 else 0

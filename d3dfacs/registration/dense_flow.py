@@ -185,10 +185,14 @@ def _constraint_weight(points, shape, factor: int, weight: float) -> np.ndarray 
     if points is None or not len(points) or weight <= 0:
         return None
     out = np.zeros(shape, np.float32)
-    cells = np.rint(np.asarray(points, np.float64) / factor).astype(int)
-    keep = ((cells[:, 0] >= 0) & (cells[:, 0] < shape[1])
-            & (cells[:, 1] >= 0) & (cells[:, 1] < shape[0]))
-    np.add.at(out, (cells[keep, 1], cells[keep, 0]), weight)
+    # Kept or dropped as floats, then cast: casting NaN or a huge value
+    # first is undefined (a NaN point landed in cell (0, 0) on some CPUs).
+    cells = np.rint(np.asarray(points, np.float64) / factor)
+    with np.errstate(invalid="ignore"):
+        keep = ((cells[:, 0] >= 0) & (cells[:, 0] < shape[1])
+                & (cells[:, 1] >= 0) & (cells[:, 1] < shape[0]))
+    cells = cells[keep].astype(np.int64)
+    np.add.at(out, (cells[:, 1], cells[:, 0]), weight)
     return out
 
 

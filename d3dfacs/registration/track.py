@@ -464,8 +464,12 @@ def residual_flow(neutral: np.ndarray, registered: np.ndarray, valid: np.ndarray
         Displacement (not a warp): ``neutral(p) ~ registered(p + d(p))``.
         Zero outside ``valid``; magnitudes clamped to ``max_px``.
     """
+    if not valid.any():  # nothing to match: the photometry would be all NaN
+        return np.zeros(valid.shape + (2,), np.float32)
     a = to_gray_u8(neutral).astype(np.float32)
     b = _match_photometry(to_gray_u8(registered).astype(np.float32), a, valid)
+    # Clipped as floats: casting NaN or values past uint8 is undefined.
+    b = np.clip(np.nan_to_num(b), 0.0, 255.0)
     flow = _farneback(a.astype(np.uint8), b.astype(np.uint8))
     weight = valid.astype(np.float32)
     sigma = max(smooth_px, 0.5)

@@ -124,15 +124,22 @@ def resample(image: np.ndarray, warp: np.ndarray, *, interpolation: str = "linea
         out = cv2.remap(np.ascontiguousarray(work), warp[..., 0], warp[..., 1], **flags)
         if work.ndim == 3 and out.ndim == 2:  # OpenCV drops a singleton channel axis
             out = out[..., None]
+    if out.dtype != dtype and np.issubdtype(dtype, np.integer):
+        return _cast_like(out, dtype)  # rounded and clipped: a bare cast is undefined out of range
     return out.astype(dtype, copy=False)
 
 
 def _cast_like(values: np.ndarray, dtype) -> np.ndarray:
-    """Float ``values`` as ``dtype``: integers rounded (half to even) and clipped."""
+    """Float ``values`` as ``dtype``: integers rounded (half to even) and
+    clipped, in float64, to the largest float below the type's bounds
+    (float32 cannot hold int32's maximum, and a cast past it is undefined);
+    NaN becomes 0."""
     dtype = np.dtype(dtype)
     if np.issubdtype(dtype, np.integer):
         info = np.iinfo(dtype)
-        values = np.clip(np.rint(values), info.min, info.max)
+        hi = np.nextafter(float(info.max) + 1.0, 0.0)
+        values = np.clip(np.rint(np.nan_to_num(np.asarray(values, np.float64))),
+                         float(info.min), hi)
     elif dtype == np.bool_:
         values = values >= 0.5
     return values.astype(dtype, copy=False)
