@@ -86,7 +86,10 @@ class Sequence:
         self.row = hit.iloc[0].to_dict()
         derived = store.table("derived")
         mine = derived[(derived["sequence_id"] == sequence_id) & (derived["status"] == DONE)]
-        self.prefixes = {"raw": self.row["array_prefix"]}
+        from .subset import holds_raw, parent_of
+        self._parent = parent_of(store)  # {} unless the store is a materialised subset
+        # A meshes: subset catalogues the raw prefix but left its arrays in the parent.
+        self.prefixes = {"raw": self.row["array_prefix"]} if holds_raw(self._parent) else {}
         self.prefixes.update({stage_name(s): p for s, p in zip(mine["step"], mine["array_path"])
                               if p})
 
@@ -102,8 +105,14 @@ class Sequence:
         return self.stage(stage)
 
     def frames(self) -> np.ndarray:
-        """Frame numbers (from the file names), in order."""
-        return np.asarray(self.store.open_array(f"{self.prefixes['raw']}/frames")[...])
+        """Frame numbers (from the file names), in order: the raw ``frames``
+        array, or, in a subset without raw arrays, the catalogue's ``frames``
+        rows (ingest writes both from the same file names)."""
+        if "raw" in self.prefixes:
+            return np.asarray(self.store.open_array(f"{self.prefixes['raw']}/frames")[...])
+        frames = self.store.table("frames")
+        mine = frames[frames["sequence_id"] == self.id].sort_values("frame_index")
+        return mine["frame"].to_numpy(np.int32)
 
     def stage(self, stage: str):
         """Stage ``stage`` as a lazy ``xarray.Dataset`` (see the module docstring).
@@ -114,8 +123,10 @@ class Sequence:
             A stage this sequence does not have, naming those it has.
         """
         if stage not in self.prefixes:
-            raise ParameterError(f"{self.id}: no stage {stage!r}; it has "
-                                 f"{', '.join(self.stages)}")
+            left = (f" (a {self._parent['stage']} subset: the rest stays in its parent "
+                    f"{self._parent['url']})" if self._parent else "")
+            raise ParameterError(f"{self.store.url}: {self.id}: no stage {stage!r}; it has "
+                                 f"{', '.join(self.stages)}{left}")
         return stage_dataset(self.store, self.prefixes[stage], self.frames(),
                              attrs={"sequence_id": self.id, "stage": stage,
                                     "combo": self.row["combo"], "store": self.store.url})

@@ -51,6 +51,7 @@ import pyarrow as pa
 from . import catalogue
 from .catalogue import TABLE_NAMES
 from .errors import D3dfacsError, StoreError
+from .subset import PARENT_ATTR, holds_raw
 from .names import DONE
 from .store import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
 from .store.codecs import chunk_crc, crc_matches
@@ -156,11 +157,13 @@ def _read_manifest(fs, root: str, relative: str) -> tuple[dict | None, Problem |
                              f"catalog/{relative}", str(error))
 
 
-def _catalogued_prefixes(tables: Mapping) -> list[tuple[str, str, str | None]]:
+def _catalogued_prefixes(tables: Mapping, raw: bool = True) -> list[tuple[str, str, str | None]]:
     """``(prefix, sequence_id, step)`` of every prefix the catalogue refers to
-    (``step`` is None for a sequence's raw arrays)."""
+    (``step`` is None for a sequence's raw arrays) and the store holds: not
+    the raw prefixes when ``raw`` is False (a subset that left them in its
+    parent, :func:`d3dfacs.materialise.holds_raw`)."""
     found = []
-    if "sequences" in tables:
+    if "sequences" in tables and raw:
         for row in tables["sequences"].select(["sequence_id", "array_prefix"]).to_pylist():
             found.append((row["array_prefix"], row["sequence_id"], None))
     if "derived" in tables:
@@ -341,7 +344,9 @@ def check_store(url, *, storage_options: Mapping | None = None,
     except (FileNotFoundError, ValueError, UnicodeDecodeError, AttributeError) as error:
         report.problems.append(Problem("zarr_root", "zarr/zarr.json", str(error) or "missing"))
         return report
-    prefixes = _catalogued_prefixes(tables)
+    parent = attrs.get(PARENT_ATTR)
+    prefixes = _catalogued_prefixes(tables, raw=holds_raw(parent))
+    report.notes += _subset_notes(parent, tables)
     for prefix, sequence_id, step in prefixes:
         report.problems += _owned(_prefix_problems(store, prefix, sequence_id, step, deep),
                                   prefix)
@@ -349,6 +354,15 @@ def check_store(url, *, storage_options: Mapping | None = None,
     report.problems += _uncatalogued_problems(store, tables)
     report.notes += _layout_notes(store, prefixes)
     return report
+
+
+def _subset_notes(parent, tables: Mapping) -> list[str]:
+    """What a materialised subset left in its parent (not damage: never copied)."""
+    if holds_raw(parent) or "sequences" not in tables:
+        return []
+    return [f"a {parent.get('stage')} subset of {parent.get('url')}: the raw arrays of its "
+            f"{tables['sequences'].num_rows} sequence(s) stay there (never copied, so not "
+            "checked here)"]
 
 
 def _layout_notes(store: Store, prefixes) -> list[str]:

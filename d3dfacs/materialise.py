@@ -59,12 +59,10 @@ from .names import (DEFAULT_METHOD, DONE, MISSING, RAW as RAW_STEP, STEP2_METHOD
                     global_step, meshes_step, procrustes_step)
 from .image3d import fixed_point_view
 from .outdir import check_out, confined, mark
+# parent_of and holds_raw are re-exported: the subset record is part of this API.
+from .subset import LINEAGE_FILE, LINEAGE_FORMAT, PARENT_ATTR, holds_raw, parent_of
 from .transforms.views import open_output, open_path, view_names
 
-#: Root Zarr group attribute (and ``catalog/LINEAGE.json``) of a materialised store.
-PARENT_ATTR = "d3dfacs_materialised"
-LINEAGE_FILE = "LINEAGE.json"
-LINEAGE_FORMAT = "d3dfacs-materialised"
 FORMATS = ("store", "npz", "obj", "ply", "glb")
 MANIFEST_COLUMNS = ["sequence_id", "subject", "combo", "frame", "frame_index", "path",
                     "sha256", "bytes", "stage", "step", "source_array_path"]
@@ -184,35 +182,6 @@ def catalog_fingerprint(store) -> str:
 
 def _absolute_url(store) -> str:
     return os.path.abspath(store.root) if store.is_local else store.fs.unstrip_protocol(store.root)
-
-
-def parent_of(store_or_path) -> dict:
-    """The record linking a materialised subset to the store it came from.
-
-    Parameters
-    ----------
-    store_or_path : Store, or path of a materialised store or file folder
-
-    Returns
-    -------
-    dict
-        ``url``, ``catalog_version``, ``catalog_fingerprint`` of the parent,
-        ``query``, ``stage``, ``steps``, ``format``, ``sequences``,
-        ``created_at``, ``code_version``; empty when it was not materialised.
-    """
-    from .store import Store
-
-    if isinstance(store_or_path, Store):
-        record = store_or_path.zarr_root.attrs.asdict().get(PARENT_ATTR)
-        return dict(record) if isinstance(record, Mapping) else {}
-    path = Path(store_or_path)
-    for candidate in (path / "lineage.json", path / "catalog" / LINEAGE_FILE):
-        if candidate.is_file():
-            try:
-                return dict(json.loads(candidate.read_text()))
-            except (OSError, ValueError, TypeError) as error:
-                raise StoreError(f"{candidate}: unreadable lineage record ({error})") from None
-    return {}
 
 
 def _lineage_record(parent, query: Mapping, stage: Stage, fmt: str, sequence_ids,
@@ -945,5 +914,5 @@ def read_manifest(folder) -> pd.DataFrame:
 
 
 __all__ = ["FORMATS", "MaterialiseReport", "MissingStepsError", "Stage", "catalog_fingerprint",
-           "lineage", "materialise", "parent_of", "parse_stage", "read_manifest",
+           "holds_raw", "lineage", "materialise", "parent_of", "parse_stage", "read_manifest",
            "write_npz_streaming"]
