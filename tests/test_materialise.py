@@ -16,6 +16,7 @@ import zarr
 from d3dfacs.image3d import fixed_point_view
 
 from d3dfacs.catalogue import au_code_rows, sequence_record
+from d3dfacs.check import check_store, repair_store
 from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError, StoreError
 from d3dfacs.facs import parse_facs
@@ -231,6 +232,97 @@ def test_bad_requests_fail_before_writing(parent, tmp_path):
         materialise(parent["url"], stage="raw", out=Path(parent["url"]) / "inside",
                     progress=False)
     assert not out.exists()
+
+
+# -- every store subset opens by name and checks clean ----------------------------
+
+#: Every ``--stage`` kind (one method each): query, stage, the stages the subset holds.
+SUBSET_STAGES = [("25", "raw", ["raw"]),
+                 ("25", "rasterised", ["raw", "rasterise"]),
+                 ("12", "registered:lk", ["raw", "rasterise", "lk"]),
+                 ("12", "meshes:lk", ["meshes:lk", "procrustes:lk"])]
+
+
+@pytest.fixture(scope="module")
+def full_parent(parent, tmp_path_factory):
+    """The parent with ``procrustes_lk`` run too, so ``meshes:lk`` takes it."""
+    url = tmp_path_factory.mktemp("full_parent") / "store"
+    shutil.copytree(parent["url"], url)
+    run(Store.open(url, mode="r+"), "procrustes", where={"all_of": "12"},
+        params={"method": "lk"}, executor="serial", progress=False)
+    return url
+
+
+@pytest.fixture(scope="module", params=SUBSET_STAGES, ids=[s for _, s, _ in SUBSET_STAGES])
+def subset(request, full_parent, tmp_path_factory):
+    where, stage, held = request.param
+    out = tmp_path_factory.mktemp("subset") / stage.replace(":", "_")
+    materialise(full_parent, where=where, stage=stage, out=out, progress=False)
+    return {"out": out, "stage": stage, "held": held, "parent": full_parent}
+
+
+def test_every_subset_lists_exactly_its_stages_with_the_parents_values(subset):
+    import d3dfacs
+    import xarray as xr
+    sub, source = d3dfacs.open_store(subset["out"]), d3dfacs.open_store(subset["parent"])
+    ids = list(sub.table("sequences")["sequence_id"])
+    assert ids
+    for sequence_id in ids:
+        mine, theirs = sub.sequence(sequence_id), source.sequence(sequence_id)
+        assert mine.stages == subset["held"], sequence_id
+        np.testing.assert_array_equal(mine.frames(), theirs.frames())
+        for stage in mine.stages:  # the parent is the oracle, value for value
+            left, right = mine.stage(stage), theirs.stage(stage)
+            assert (left.attrs.pop("store"), right.attrs.pop("store")) == (sub.url, source.url)
+            xr.testing.assert_identical(left, right)
+    if "raw" not in subset["held"]:
+        with pytest.raises(ParameterError, match=r"no stage 'raw'.*stays in its parent"):
+            sub.sequence(ids[0]).stage("raw")
+
+
+def test_every_subset_checks_clean_and_its_repair_plan_is_empty(subset, capsys):
+    report = check_store(subset["out"], deep=True)
+    assert report.ok, report.summary()
+    assert report.checked["prefixes"] == len(Store.open(subset["out"]).table("derived")) + (
+        len(Store.open(subset["out"]).table("sequences")) if "raw" in subset["held"] else 0)
+    assert repair_store(subset["out"], deep=True, plan_only=True).planned == []
+    assert main(["check", str(subset["out"]), "--deep"]) == 0
+    assert main(["check", str(subset["out"]), "--repair", "--plan", "--deep"]) == 0
+    printed = capsys.readouterr().out
+    assert "DAMAGED" not in printed and "plan:" not in printed
+
+
+def test_a_flipped_byte_in_a_held_chunk_of_a_subset_is_still_found(subset, tmp_path):
+    out = tmp_path / "subset"
+    shutil.copytree(subset["out"], out)
+    sub = Store.open(out)
+    derived = sub.table("derived")
+    sequence_id = sub.table("sequences")["sequence_id"].iloc[0]
+    if subset["held"] == ["raw"]:
+        prefix, step = sub.table("sequences")["array_prefix"].iloc[0], None
+    else:  # the last held step of a real sequence
+        row = derived[derived["sequence_id"] == sequence_id].iloc[-1]
+        prefix, step = row["array_path"], row["step"]
+    chunk = sorted(p for p in (out / "zarr" / prefix).rglob("c/*") if p.is_file())[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    report = check_store(out, deep=True)
+    assert [(p.kind, p.prefix, p.step) for p in report.problems] == [
+        ("unreadable_chunk", prefix, step)], report.summary()
+    assert main(["check", str(out), "--deep"]) == 1
+    plan = " ".join(repair_store(out, deep=True, plan_only=True).planned)
+    # Only what is damaged leaves: the sequence itself only if its raw arrays are.
+    dropped = f"without sequences {sequence_id}" if step is None else "without sequences -"
+    assert dropped in plan and f"zarr/{prefix} to" in plan
+
+
+@pytest.mark.parametrize("record, held", [({}, True), ({"steps": ["raw", "rasterise"]}, True),
+                                          ({"steps": ["meshes_lk"]}, False),
+                                          ({"steps": "meshes_lk"}, True), (None, True)])
+def test_holds_raw_only_believes_a_steps_list_without_raw(record, held):
+    from d3dfacs.materialise import holds_raw
+    assert holds_raw(record) is held
 
 
 # -- plain files -----------------------------------------------------------------
