@@ -13,7 +13,8 @@ Stages are named as the catalogue's ``derived.step`` with the method or
 model after a colon: ``raw``, ``rasterise``, each Step-2 method (``lk``,
 ``aam_tps``, ...), ``global:<method>``, ``meshes:<method>``,
 ``procrustes:<method>``, ``model:<name>``; only those the current catalogue
-holds for the sequence are listed.
+holds for the sequence are listed (no ``raw`` in a ``meshes:`` subset, which
+left the raw arrays in its parent: :func:`d3dfacs.subset.holds_raw`).
 
 Every Dataset has
 

@@ -26,6 +26,10 @@ kind                   meaning
                        (and has no ingest error for): a lost update
 =====================  =========================================================
 
+A materialised subset that left its sequences' raw arrays in its parent
+(``meshes:``; :func:`d3dfacs.subset.holds_raw`) is checked for what it holds:
+those raw prefixes are not looked for, and a note says so.
+
 Repair (:func:`repair_store`) holds the store's writer lock, plans first
 (``plan_only`` prints the plan and changes nothing), never edits a file in
 place and never deletes data: a damaged or rolled-back ``CURRENT`` or
