@@ -226,9 +226,11 @@ class AUBasis:
         Parameters
         ----------
         facs : str, FacsCombo or iterable of codes
-            Parsed with :func:`d3dfacs.facs.parse_facs`. Laterality and
-            intensity letters are accepted but not modelled: the basis holds
-            one symmetric displacement per AU, learned at the coded peak.
+            Parsed with :func:`d3dfacs.facs.parse_facs`. Side and intensity
+            letters (``L12``, ``12C``) are refused with a one-line error
+            rather than dropped: the basis holds one symmetric displacement
+            per AU, learned at the coded peak, so it can show neither a
+            one-sided AU nor a FACS intensity; ``intensity`` scales an AU.
         intensity : float or mapping
             Scale of every AU, or ``{code: scale}`` (codes as int or str;
             AUs not listed get 1.0). 1.0 is the mean training peak.
@@ -239,6 +241,12 @@ class AUBasis:
             If an AU is not in the basis.
         """
         combo = as_combo(facs)
+        lettered = [str(c) for c in combo if c.laterality or c.intensity]
+        if lettered:
+            raise ParameterError(
+                f"{', '.join(lettered)} in {str(facs)!r}: the model holds one symmetric "
+                f"displacement per AU, so it cannot honour a side or intensity letter; write "
+                f"the bare code and scale it with intensity (--intensity)")
         index = {int(c): i for i, c in enumerate(self.codes)}
         unknown = [n for n in combo.numbers if n not in index]
         if unknown:

@@ -26,22 +26,33 @@ import pyarrow.compute as pc
 
 from .catalogue import MAX_MASK_CODE, au_mask
 from .errors import FacsParseError, ParameterError
-from .facs import INTENSITIES, LATERALITIES, as_combo
+from .facs import INTENSITIES, LATERALITIES, ActionCode, as_combo
 
-def parse_codes(value, label: str = "codes") -> tuple[int, ...] | None:
-    """Code numbers of a FACS string (``"1+2"``), a number or a list; None stays None."""
+def parse_tokens(value, label: str = "codes") -> tuple[ActionCode, ...] | None:
+    """The action codes of a FACS string (``"L4+12C"``), a number or a list,
+    side and intensity letters kept; None stays None."""
     if value is None:
         return None
     if isinstance(value, (int,)) and not isinstance(value, bool):
         value = [value]
     try:
-        numbers = as_combo(value).numbers
+        tokens = as_combo(value).codes
     except FacsParseError as error:
         raise ParameterError(f"{label}: {error}") from None
-    too_big = [n for n in numbers if n > MAX_MASK_CODE]
+    too_big = sorted({t.code for t in tokens if t.code > MAX_MASK_CODE})
     if too_big:
         raise ParameterError(f"{label}: codes {too_big} are above {MAX_MASK_CODE}")
-    return numbers
+    return tokens
+
+
+def parse_codes(value, label: str = "codes") -> tuple[int, ...] | None:
+    """Code numbers of a FACS string (``"1+2"``), a number or a list; None stays None."""
+    tokens = parse_tokens(value, label)
+    return None if tokens is None else tuple(sorted({t.code for t in tokens}))
+
+
+def _decorated(tokens) -> bool:
+    return any(t.laterality or t.intensity for t in tokens or ())
 
 
 def parse_intensity(value) -> int | None:
@@ -89,8 +100,9 @@ def au_mask_filter(sequences: pa.Table, *, all_of=None, any_of=None, none_of=Non
     sequences : pyarrow.Table
         With ``au_mask_lo`` and ``au_mask_hi`` (uint64).
     all_of, any_of, none_of, exactly : FACS string, number or list, optional
-        Every code / at least one code / no code / exactly these codes
-        (intensities and laterality are ignored here).
+        Every code / at least one code / no code / exactly these code
+        numbers. Side and intensity letters are not in the bitmask:
+        :func:`select_sequences` applies them from ``au_codes``.
 
     Returns
     -------
@@ -147,6 +159,94 @@ def _sequences_with(au_codes: pa.Table, codes: Sequence[int] | None, *,
     return pc.unique(rows.column("sequence_id").combine_chunks())
 
 
+def _sequences_matching(au_codes: pa.Table, token: ActionCode) -> pa.Array:
+    """``sequence_id`` values coded with ``token``: its number, and its side
+    and intensity exactly where it writes them (``L4`` is AU4 coded left,
+    ``4D`` AU4 at intensity D on any side, ``4`` AU4 however coded)."""
+    condition = pc.equal(au_codes.column("code"), pa.scalar(token.code, pa.int16()))
+    if token.laterality:
+        condition = pc.and_(condition, pc.equal(au_codes.column("laterality"), token.laterality))
+    if token.intensity:
+        condition = pc.and_(condition, pc.equal(au_codes.column("intensity"), token.intensity))
+    return pc.unique(au_codes.filter(condition).column("sequence_id").combine_chunks())
+
+
+def _mask_numbers(tokens: dict) -> dict:
+    """The code numbers each FACS argument gives the bitmask filter.
+
+    All of ``all_of`` and ``exactly`` (a decorated token needs its number
+    too); only the plain tokens of ``none_of`` (none_of ``L4`` must keep
+    R4 sequences); none of an ``any_of`` with a decorated token, whose
+    union :func:`_token_filters` takes whole.
+    """
+    def plain(group):
+        numbers = sorted({t.code for t in group if not (t.laterality or t.intensity)})
+        return numbers or None
+
+    def numbers(group):
+        return sorted({t.code for t in group}) or None if group is not None else None
+
+    return {"all_of": numbers(tokens["all_of"]), "exactly": numbers(tokens["exactly"]),
+            "none_of": plain(tokens["none_of"] or ()),
+            "any_of": None if _decorated(tokens["any_of"]) else numbers(tokens["any_of"])}
+
+
+def _token_filters(store, sequences: pa.Table, keep, tokens: dict) -> pa.ChunkedArray:
+    """``keep`` narrowed by the side and intensity letters of the FACS
+    arguments (the bitmask has matched their numbers only)."""
+    if not any(_decorated(t) for t in tokens.values()):
+        return keep
+    au_codes = store.arrow_table("au_codes")
+    ids = sequences.column("sequence_id")
+
+    def having(token):
+        return pc.is_in(ids, value_set=_sequences_matching(au_codes, token))
+
+    for token in tokens["all_of"] or ():
+        if token.laterality or token.intensity:
+            keep = pc.and_(keep, having(token))
+    for token in tokens["exactly"] or ():
+        if token.laterality or token.intensity:
+            keep = pc.and_(keep, having(token))
+    for token in tokens["none_of"] or ():
+        if token.laterality or token.intensity:
+            keep = pc.and_(keep, pc.invert(having(token)))
+    if _decorated(tokens["any_of"]):
+        some = None
+        for token in tokens["any_of"]:
+            some = having(token) if some is None else pc.or_(some, having(token))
+        keep = pc.and_(keep, some)
+    return keep
+
+
+def check_subjects(store, subject) -> list[str] | None:
+    """``subject`` as a list of names the store holds, or a one-line error.
+
+    A name matches exactly (subjects are case-sensitive folder names); an
+    unknown one is an error naming the near matches, rather than a query
+    that silently returns nothing.
+    """
+    if subject is None:
+        return None
+    names = [subject] if isinstance(subject, str) else [str(s) for s in subject]
+    known = [str(s) for s in store.arrow_table("subjects").column("subject").to_pylist()]
+    for name in names:
+        if name not in known:
+            raise ParameterError(f"subject {name!r}: not in this store; {_near(name, known)}")
+    return names
+
+
+def _near(name: str, known: list[str]) -> str:
+    import difflib
+    folded = {k.lower(): k for k in known}
+    near = ([folded[name.lower()]] if name.lower() in folded else
+            difflib.get_close_matches(name, known, n=3, cutoff=0.5))
+    if near:
+        return "did you mean " + " or ".join(repr(n) for n in near) + "?"
+    shown = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "")
+    return f"its subjects are {shown or 'none'}"
+
+
 def select_sequences(store, *, all_of=None, any_of=None, none_of=None, exactly=None,
                      min_intensity=None, laterality=None, subject=None, expert=None,
                      min_frames=None, max_frames=None) -> pa.Table:
@@ -157,7 +257,12 @@ def select_sequences(store, *, all_of=None, any_of=None, none_of=None, exactly=N
     store : Store
         Anything with ``arrow_table(name)``.
     all_of, any_of, none_of, exactly : FACS string (``"1+2"``), number or list
-        The sequence codes all / at least one / none / exactly these numbers.
+        The sequence codes all / at least one / none / exactly these codes.
+        A token's side and intensity letters are matched exactly where it
+        writes them: ``L4`` is AU4 coded left (not right, not both sides),
+        ``4D`` is AU4 coded at intensity D, ``L4D`` both, and ``4`` is AU4
+        whatever its side and intensity. ``exactly`` compares the set of
+        code numbers, and each decorated token must match too.
     min_intensity : letter A-E or 1-5, optional
         The codes of ``all_of`` (each of them) and of ``any_of`` (at least
         one of them) must be coded at this intensity or higher; with neither
@@ -166,6 +271,8 @@ def select_sequences(store, *, all_of=None, any_of=None, none_of=None, exactly=N
         Keep sequences with a code of this laterality among the asked codes
         (``all_of``, ``any_of``, ``exactly``), or among all codes if none asked.
     subject : str or list of str, optional
+        Subject names, exactly as the catalogue spells them; an unknown
+        name is a ``ParameterError`` naming the near matches.
     expert : bool, optional
         Keep FACS experts' (True) or non-experts' (False) sequences.
     min_frames, max_frames : int, optional
@@ -177,10 +284,13 @@ def select_sequences(store, *, all_of=None, any_of=None, none_of=None, exactly=N
         Matching rows, in ``sequence_id`` order of the catalogue.
     """
     sequences = store.arrow_table("sequences")
-    keep = au_mask_filter(sequences, all_of=all_of, any_of=any_of, none_of=none_of,
-                          exactly=exactly)
-    if subject is not None:
-        names = [subject] if isinstance(subject, str) else list(subject)
+    tokens = {"all_of": parse_tokens(all_of, "all_of"), "any_of": parse_tokens(any_of, "any_of"),
+              "none_of": parse_tokens(none_of, "none_of"),
+              "exactly": parse_tokens(exactly, "exactly")}
+    keep = au_mask_filter(sequences, **_mask_numbers(tokens))
+    keep = _token_filters(store, sequences, keep, tokens)
+    names = check_subjects(store, subject)
+    if names is not None:
         keep = pc.and_(keep, pc.is_in(sequences.column("subject"),
                                       value_set=pa.array(names, pa.string())))
     if expert is not None:

@@ -190,6 +190,10 @@ def test_au_synthesis_errors(au_model, model):
         model.synthesise("12")
     with pytest.raises(ParameterError, match="not in"):
         au_model.synthesise("12", intensity={25: 1.0})
+    # A side or intensity letter the basis cannot show is refused, not dropped.
+    for lettered, named in (("L12", "L12"), ("12C+26", "12C"), ("R12B+L26", "R12B, L26")):
+        with pytest.raises(ParameterError, match=f"^{named} in .*cannot honour"):
+            au_model.synthesise(lettered)
 
 
 def test_save_load_round_trip_is_exact(au_model, tmp_path):

@@ -22,10 +22,10 @@ SEQUENCES = [
 EXPERT = {"Gwenda": True, "Joe": False, "Eva": False}
 
 
-def build(tmp_path) -> Store:
+def build(tmp_path, table=SEQUENCES, expert=EXPERT) -> Store:
     store = Store.create(tmp_path / "store")
     sequences, codes, frames = [], [], []
-    for subject, folder, coded, numbers, peak in SEQUENCES:
+    for subject, folder, coded, numbers, peak in table:
         combo = parse_facs(coded or folder)
         sequence_id = f"{subject}/{folder}"
         sequences.append(sequence_record(
@@ -38,10 +38,10 @@ def build(tmp_path) -> Store:
                     "bmp_path": f"{sequence_id}/{folder}_{n:03d}.bmp", "n_vertices": 10,
                     "n_uvs": 10, "n_faces": 8, "obj_sha256": "a", "bmp_sha256": "b",
                     "is_peak": n == peak} for i, n in enumerate(numbers)]
-    subjects = [{"subject_id": i, "subject": name, "facs_expert": EXPERT[name],
-                 "n_sequences": sum(s[0] == name for s in SEQUENCES),
-                 "n_frames": sum(len(s[3]) for s in SEQUENCES if s[0] == name)}
-                for i, name in enumerate(sorted(EXPERT))]
+    subjects = [{"subject_id": i, "subject": name, "facs_expert": expert[name],
+                 "n_sequences": sum(s[0] == name for s in table),
+                 "n_frames": sum(len(s[3]) for s in table if s[0] == name)}
+                for i, name in enumerate(sorted(expert))]
     store.commit({"sequences": pd.DataFrame(sequences), "au_codes": pd.DataFrame(codes),
                   "frames": pd.DataFrame(frames), "subjects": pd.DataFrame(subjects)})
     return Store.open(tmp_path / "store")
