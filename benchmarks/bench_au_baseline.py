@@ -4,7 +4,7 @@ Reproduces the demo's AU-recognition step (``d3dfacs demo``: ``small``
 preset, ``paper`` difficulty, ``kfold:3`` subject-disjoint over AUs coded in
 3+ sequences, ``apex:2`` frames) on a store, for every feature source in
 ``--features`` and every ``components`` rule in ``--components``, with the
-same classifier (:func:`d3dfacs.baseline.run_baseline`) and the same folds
+same classifier (:func:`d3dfacs.splits.baseline.run_baseline`) and the same folds
 (the fold assignment depends on the labels only, checked equal). Prints per
 source and rule the mean F1 over AUs with its 95% Student-t interval over
 the folds (each fold's mean over its AUs), the per-AU F1 table, the chosen
@@ -37,10 +37,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from d3dfacs.baseline import run_baseline
+from d3dfacs.splits.baseline import run_baseline
 from d3dfacs.demo import COMPARISON_FEATURES, DEMO_FEATURES, build_au_model, splits_protocol
 from d3dfacs.evaluation.seeds import mean_ci, paired_p
-from d3dfacs.splits import make_splits
+from d3dfacs.splits.make import make_splits
 from d3dfacs.store import Store
 
 FEATURES = (DEMO_FEATURES, COMPARISON_FEATURES, "model:default@neutral",
@@ -50,7 +50,7 @@ STEPS = ("rasterise", "aam_tps", "aam_dense", "register_global", "sample_meshes"
 
 
 def prepare(out: Path, frames: int, seed: int, workers: int) -> Store:
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.synth import generate_corpus
     from d3dfacs.transforms import run
     raw, url = out / "raw", out / "store"

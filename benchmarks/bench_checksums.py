@@ -47,8 +47,8 @@ def _kind(chunk: Path) -> str:
 
 
 def detection(flips: int, swaps: int, seed: int) -> None:
-    from d3dfacs.check import check_store
-    from d3dfacs.ingest import ingest
+    from d3dfacs.store.check import check_store
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
     from d3dfacs.synth import generate_corpus
     from d3dfacs.transforms import run

@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--s3", action="store_true")
     args = parser.parse_args()
-    from d3dfacs.check import check_store
+    from d3dfacs.store.check import check_store
     from d3dfacs.store import Store
     from d3dfacs.synth import generate_corpus
 

@@ -4,7 +4,7 @@ For one frame: the canonical image (``mesh_to_image3d`` of the canonical
 points) and the dense error map of a smooth warp, ours
 (``dense_error_map``: ``cv2.remap`` of the masked image and of the mask,
 renormalised) against what a user would otherwise write with the project's
-exact sampler (``d3dfacs.image3d.sample_image3d``: ``scipy.ndimage.
+exact sampler (``d3dfacs.geometry.image3d.sample_image3d``: ``scipy.ndimage.
 map_coordinates`` at the neutral face's pixels) and ``numpy`` norms. The
 agreement column is the largest difference between the two error maps (mm):
 older OpenCV rounded float remap positions to 1/32 px; the OpenCV 5.1 here
@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from d3dfacs.evaluation.dense import FULL_WEIGHT, canonical_image, dense_error_map
-from d3dfacs.image3d import sample_image3d
+from d3dfacs.geometry.image3d import sample_image3d
 from d3dfacs.registration.warp import identity_warp
 
 

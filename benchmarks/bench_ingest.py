@@ -176,7 +176,7 @@ def baseline(raw: Path, out: Path) -> float:
 
 
 def throughput_table(quick: bool, n_frames: int) -> list[dict]:
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "RAW"

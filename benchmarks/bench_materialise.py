@@ -41,7 +41,7 @@ warnings.filterwarnings("ignore", category=UserWarning)
 def make_texture_store(url, n_sequences: int, n_frames: int, rows: int, cols: int,
                        seed: int = 0):
     """A store of AU12 sequences with texture-like raw textures (no meshes)."""
-    from d3dfacs.catalogue import au_code_rows, sequence_record
+    from d3dfacs.store.schema import au_code_rows, sequence_record
     from d3dfacs.facs import parse_facs
     from d3dfacs.store import Store
 
@@ -105,7 +105,7 @@ def _arrays(store, prefix):
 def run_one(method: str, src: str, out: str) -> dict:
     """Run one method in this process; returns seconds and peak RSS growth."""
     import zarr
-    from d3dfacs.materialise import materialise
+    from d3dfacs.materialise.subset import materialise
     from d3dfacs.store import Store
     from d3dfacs.transforms.provenance import status
 

@@ -31,8 +31,8 @@ import numpy as np
 import zarr
 from scipy.linalg import subspace_angles
 
-from d3dfacs.model import LinearModel
-from d3dfacs.pca import streaming_pca
+from d3dfacs.model.linear import LinearModel
+from d3dfacs.geometry.pca import streaming_pca
 
 RANK = 40
 

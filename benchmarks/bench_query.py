@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from d3dfacs.catalogue import au_mask
+from d3dfacs.store.schema import au_mask
 from d3dfacs.facs import vocabulary
 from d3dfacs.store import Store
 
@@ -95,7 +95,7 @@ def run(n: int, root: Path, repeats: int) -> list[dict]:
     store = Store.open(root / f"store_{n}")
     store.arrow_table("sequences"), store.arrow_table("au_codes"), store.arrow_table("subjects")
     frame = store.table("sequences")
-    from d3dfacs.query import connect, select_sequences
+    from d3dfacs.store.query import connect, select_sequences
     connection = connect(store)
     wanted = {17, 25}
     mask = (1 << 17) | (1 << 25)

@@ -11,7 +11,7 @@ multi-frame row. Prints two tables:
    ``skimage.draw.polygon`` per triangle + barycentric weights, with each
    one's speed-up over the numpy baseline and agreement with the fused
    kernel.
-2. For every encoding of ``d3dfacs.image3d.encoding_candidates``: MB per
+2. For every encoding of ``d3dfacs.geometry.image3d.encoding_candidates``: MB per
    frame on disk, write and read ms per frame, max error in mm, and the
    size ratio against ``np.save`` of raw float32 (what a user would
    otherwise do).
@@ -27,10 +27,10 @@ import warnings
 
 import numpy as np
 
-from d3dfacs.image3d import (DEFAULT_ENCODING, check_image3d_range, encoding_candidates,
-                             fixed_point_view,
-                             mesh_to_image3d, meshes_to_image3d, sample_image3d)
-from d3dfacs.raster import interpolate, rasterise_faces, rasterise_interpolate, uv_to_px
+from d3dfacs.geometry.image3d import (DEFAULT_ENCODING, check_image3d_range, encoding_candidates,
+                                      fixed_point_view, mesh_to_image3d, meshes_to_image3d,
+                                      sample_image3d)
+from d3dfacs.geometry.raster import interpolate, rasterise_faces, rasterise_interpolate, uv_to_px
 
 
 def face_mesh(n_rows=150, n_cols=200, *, jitter=0.25, noise_mm=0.0, seed=0):

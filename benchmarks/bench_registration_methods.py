@@ -24,7 +24,7 @@ import pandas as pd
 
 from d3dfacs.evaluation import evaluate
 from d3dfacs.evaluation.seeds import mean_ci, paired_p
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 from d3dfacs.synth import generate_corpus
 from d3dfacs.transforms import run

@@ -34,7 +34,7 @@ from d3dfacs.evaluation.evaluate import evaluate_seeds
 from d3dfacs.evaluation.report import LABELS, calibration
 from d3dfacs.evaluation.seeds import ci_text
 from d3dfacs.evaluation.tracking import TABLE2_METHODS, paper_table2
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 from d3dfacs.synth import generate_corpus
 from d3dfacs.transforms import run

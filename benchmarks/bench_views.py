@@ -291,7 +291,7 @@ def _mask_codecs(store, prefixes) -> None:
     (``mask_array_kwargs``: blosc-lz4 unshuffled) and bit-shuffled (the
     previous default): MB and read core-ms per frame."""
     from zarr.codecs import BloscCodec
-    from d3dfacs.image3d import mask_array_kwargs
+    from d3dfacs.geometry.image3d import mask_array_kwargs
     from d3dfacs.transforms.views import renderings
     masks = np.asarray(renderings(store, prefixes[0])._sources()["mask"][...])
     codecs = {"default (lz4)": mask_array_kwargs(masks.shape[1:])["compressors"],
@@ -312,7 +312,7 @@ def _image3d_layouts(store, prefixes) -> None:
     best of 3 passes' core-ms per frame to write the codes, to read them, and
     to read and resample them as a 3D image view does."""
     import zarr
-    from d3dfacs.image3d import encoding_candidates
+    from d3dfacs.geometry.image3d import encoding_candidates
     from d3dfacs.registration.warp import MaskedResampler
     from d3dfacs.store.chunk_read import read_frame
     from d3dfacs.transforms.views import renderings

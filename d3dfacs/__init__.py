@@ -5,10 +5,13 @@ __version__ = "0.1.0"
 
 import warnings as _warnings
 
-from ._cachedir import configure_numba_cache as _configure_numba_cache
+from ._compat import install as _install_moved_names
+from .runtime.cachedir import configure_numba_cache as _configure_numba_cache
+
+_install_moved_names()  # the import paths of 0.1 (d3dfacs._compat)
 
 # Before any submodule imports numba: compiled kernels go to a user cache
-# folder, not the source tree (d3dfacs._cachedir).
+# folder, not the source tree (d3dfacs.runtime.cachedir).
 _configure_numba_cache()
 
 # The bounded-error 3D-image encoding uses numcodecs filters through zarr's

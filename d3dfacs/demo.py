@@ -79,10 +79,10 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     synth_overrides
         Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``, ...).
     """
-    from .baseline import run_baseline
+    from .splits.baseline import run_baseline
     from .evaluation import evaluate
-    from .ingest import ingest
-    from .splits import make_splits
+    from .ingest.ingest_raw import ingest
+    from .splits.make import make_splits
     from .store import Store
     from .synth import generate_corpus
     from .transforms import run

@@ -68,7 +68,7 @@ def pipeline_corpus(tmp_path_factory):
 def pipeline_store(pipeline_corpus, tmp_path_factory):
     """A store of :data:`PIPELINE_CORPUS` with every pipeline step run (with
     default parameters). Tests must not modify it: copy it first."""
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
     from d3dfacs.transforms import run
     url = tmp_path_factory.mktemp("pipeline_store") / "store"

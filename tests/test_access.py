@@ -142,7 +142,7 @@ def test_current_view_is_what_plain_tools_read_and_heals_after_an_interrupted_pu
     import duckdb
     import pandas as pd
     import pyarrow.parquet as pq
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     url = tmp_path / "store"
     ingest(tiny_corpus, url, workers=1, progress=False, batch_size=2)
     store = Store.open(url, mode="r+")

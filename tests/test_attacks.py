@@ -16,11 +16,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from d3dfacs import catalogue
-from d3dfacs.check import check_store, repair_store
+from d3dfacs.store import schema as catalogue
+from d3dfacs.store.check import check_store, repair_store
 from d3dfacs.cli import main
 from d3dfacs.errors import StoreError
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import CommitConflict, Store
 from d3dfacs.transforms import run
 

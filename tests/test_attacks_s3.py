@@ -12,9 +12,9 @@ import time
 import fsspec
 import pytest
 
-from d3dfacs import catalogue
-from d3dfacs.check import check_store
-from d3dfacs.ingest import ingest
+from d3dfacs.store import schema as catalogue
+from d3dfacs.store.check import check_store
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import CommitConflict, Store
 from test_attacks import ALL, CLI, CORPUS, _dead_pid, _note, stale_lock_race
 

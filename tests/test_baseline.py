@@ -5,10 +5,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from d3dfacs.baseline import chance_f1, run_baseline, score_fold
+from d3dfacs.splits.baseline import chance_f1, run_baseline, score_fold
 from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError
-from d3dfacs.splits import load, make_splits
+from d3dfacs.splits.make import load, make_splits
 
 COMBOS = ["1+2", "4", "12+25", "26"]
 
@@ -16,7 +16,7 @@ COMBOS = ["1+2", "4", "12+25", "26"]
 @pytest.fixture(scope="module")
 def corpus_store(tmp_path_factory):
     """3 subjects x 4 sequences x 10 frames, synthesised and ingested with ground truth."""
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.synth import generate_corpus
     root = tmp_path_factory.mktemp("baseline")
     generate_corpus(root / "raw", preset="small", seed=0, progress=False, sequences=COMBOS,
@@ -119,7 +119,7 @@ def test_commands(corpus_store, tmp_path, capsys):
 
 
 def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
-    from d3dfacs.splits import iter_batches, load_labelled
+    from d3dfacs.splits.make import iter_batches, load_labelled
     from d3dfacs.store import Store
     make_splits(str(corpus_store), "kfold:3", out=tmp_path, min_count=3, features="textures")
     X_train, train, X_test, test = load_labelled(tmp_path, fold=1)
@@ -146,7 +146,7 @@ MODEL_STEPS = ("rasterise", "aam_dense", "register_global", "sample_meshes", "pr
 @pytest.fixture(scope="module")
 def model_store(tmp_path_factory):
     """3 subjects x 4 sequences x 10 frames through the pipeline up to the model."""
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
     from d3dfacs.synth import generate_corpus
     from d3dfacs.transforms import run

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d3dfacs.mesh_export import texture_colours
-from d3dfacs.raster import rasterise_faces
+from d3dfacs.materialise.mesh_export import texture_colours
+from d3dfacs.geometry.raster import rasterise_faces
 from d3dfacs.registration.aam import sample_bilinear
 from d3dfacs.registration.dense_flow import _constraint_weight
 from d3dfacs.registration.track import residual_flow

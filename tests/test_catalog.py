@@ -6,7 +6,7 @@ import pandas as pd
 import pyarrow as pa
 import pytest
 
-from d3dfacs import catalogue
+from d3dfacs.store import schema as catalogue
 from d3dfacs.errors import SchemaError, StoreError
 from d3dfacs.facs import parse_facs
 

@@ -8,7 +8,7 @@ import pytest
 import zarr
 
 from d3dfacs.errors import StoreError
-from d3dfacs.image3d import image3d_array_kwargs, mask_array_kwargs
+from d3dfacs.geometry.image3d import image3d_array_kwargs, mask_array_kwargs
 from d3dfacs.store.chunk_read import _plan, read_frame
 from d3dfacs.store.codecs import default_compressor, with_checksum
 from d3dfacs.transforms._register import _field_kwargs

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status

@@ -19,7 +19,7 @@ from d3dfacs.evaluation.model_quality import QUALITY_COLUMNS
 from d3dfacs.evaluation.report import HEADLINE_COLUMNS
 from d3dfacs.evaluation.sources import frame_canonical_mesh
 from d3dfacs.evaluation.tracking import TRACKING_COLUMNS
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.registration.warp import identity_warp
 from d3dfacs.store import Store
 from d3dfacs.transforms import run

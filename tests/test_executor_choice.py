@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 import d3dfacs
-from d3dfacs.parallel import POOL_START_S, choose
+from d3dfacs.runtime.parallel import POOL_START_S, choose
 
 PACKAGE = Path(d3dfacs.__file__).resolve().parent
 
@@ -20,7 +20,7 @@ PACKAGE = Path(d3dfacs.__file__).resolve().parent
 # raster kernel, with its cache=True index, wherever numba is pointed.
 _RASTERISE = textwrap.dedent("""
     import numpy as np
-    from d3dfacs.raster import rasterise_faces
+    from d3dfacs.geometry.raster import rasterise_faces
     points = np.array([[1.0, 1.0], [30.0, 2.0], [5.0, 28.0]])
     face_index, _ = rasterise_faces(points, np.array([[0, 1, 2]]), (32, 32))
     print(int((face_index == 0).sum()))
@@ -86,7 +86,7 @@ def test_choice_rule_against_hand_computed_cases():
 
 @pytest.fixture(scope="module")
 def two_sequence_store(tiny_corpus_factory, tmp_path_factory):
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     raw = tiny_corpus_factory(subjects=1, sequences=2, n_frames=3)
     store_path = tmp_path_factory.mktemp("choice") / "store"
     report = ingest(raw, store_path, progress=False)

@@ -14,10 +14,10 @@ import uuid
 import numpy as np
 import pytest
 
-from d3dfacs.check import QUARANTINE, check_store, repair_store
+from d3dfacs.store.check import QUARANTINE, check_store, repair_store
 from d3dfacs.cli import main
 from d3dfacs.errors import StoreError
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status

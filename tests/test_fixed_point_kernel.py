@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d3dfacs.image3d import check_image3d_range
-from d3dfacs.raster import fixed_point_int16
+from d3dfacs.geometry.image3d import check_image3d_range
+from d3dfacs.geometry.raster import fixed_point_int16
 
 
 def _numpy_encode(values, offset, scale):
@@ -53,7 +53,7 @@ def test_range_check_fast_path_still_refuses_what_the_masks_refuse():
 
 @pytest.mark.parametrize("scale, offset", [(100.0, 0.0), (100.0, 12.3), (1 / 0.003, -7.5)])
 def test_fused_decoder_is_bit_identical_to_numpy(scale, offset):
-    from d3dfacs.raster import from_fixed_point_int16
+    from d3dfacs.geometry.raster import from_fixed_point_int16
     stored = np.arange(-32768, 32768, dtype=np.int16).reshape(64, 512, 2)
     expected = (stored / scale + offset).astype(np.float32)
     got = from_fixed_point_int16(stored[:, ::3], scale, offset)

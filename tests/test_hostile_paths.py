@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from d3dfacs import catalogue
+from d3dfacs.store import schema as catalogue
 from d3dfacs.errors import StoreError
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store, check_relative_path
 from d3dfacs.transforms import run
 

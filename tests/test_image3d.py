@@ -4,11 +4,11 @@ import pytest
 import zarr
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.image3d import (check_image3d_range, encoding_candidates, fixed_point_view,
-                             image3d_array_kwargs,
-                             image3d_error_bound_mm, mask_array_kwargs, mesh_to_image3d,
-                             meshes_to_image3d, sample_image3d, uv_face_orientation)
-from d3dfacs.raster import interpolate, rasterise_faces, uv_to_px
+from d3dfacs.geometry.image3d import (check_image3d_range, encoding_candidates, fixed_point_view,
+                                      image3d_array_kwargs, image3d_error_bound_mm,
+                                      mask_array_kwargs, mesh_to_image3d, meshes_to_image3d,
+                                      sample_image3d, uv_face_orientation)
+from d3dfacs.geometry.raster import interpolate, rasterise_faces, uv_to_px
 
 # zarr warns that numcodecs filters are outside the v3 spec; that is known.
 pytestmark = pytest.mark.filterwarnings("ignore:Numcodecs codecs are not in the Zarr")
@@ -381,7 +381,7 @@ def test_fixed_point_is_bit_identical_to_numcodecs_and_uses_only_spec_codecs(tmp
     refused before anything is stored: the cast would be undefined
     behaviour, its code different from one machine to the next."""
     from numcodecs import FixedScaleOffset
-    from d3dfacs.raster import FixedPointRangeError
+    from d3dfacs.geometry.raster import FixedPointRangeError
     for offset in (0.0, 12.5):
         frames = stored_face_frames((32, 40))
         # The two ends of the range and a value between two steps.

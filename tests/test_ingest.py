@@ -12,7 +12,7 @@ import pytest
 
 from d3dfacs.cli import main
 from d3dfacs.facs import parse_facs
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.io.bmp import read_bmp
 from d3dfacs.io.landmarks import read_pts
 from d3dfacs.io.obj import read_obj

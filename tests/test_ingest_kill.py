@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 
 COMBOS = ["12", "4", "26+25", "1", "20", "16+10+25"]

@@ -13,16 +13,16 @@ import pandas as pd
 import pytest
 import zarr
 
-from d3dfacs.image3d import fixed_point_view
+from d3dfacs.geometry.image3d import fixed_point_view
 
-from d3dfacs.catalogue import au_code_rows, sequence_record
-from d3dfacs.check import check_store, repair_store
+from d3dfacs.store.schema import au_code_rows, sequence_record
+from d3dfacs.store.check import check_store, repair_store
 from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError, StoreError
 from d3dfacs.facs import parse_facs
-from d3dfacs.ingest import ingest
-from d3dfacs.materialise import (MissingStepsError, lineage, materialise, parent_of,
-                                 read_manifest)
+from d3dfacs.ingest.ingest_raw import ingest
+from d3dfacs.materialise.subset import (MissingStepsError, lineage, materialise, parent_of,
+                                        read_manifest)
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status
@@ -321,7 +321,7 @@ def test_a_flipped_byte_in_a_held_chunk_of_a_subset_is_still_found(subset, tmp_p
                                           ({"steps": ["meshes_lk"]}, False),
                                           ({"steps": "meshes_lk"}, True), (None, True)])
 def test_holds_raw_only_believes_a_steps_list_without_raw(record, held):
-    from d3dfacs.materialise import holds_raw
+    from d3dfacs.materialise.subset import holds_raw
     assert holds_raw(record) is held
 
 

@@ -70,7 +70,7 @@ def test_the_scan_finds_a_planted_re_spelling():
 
 @pytest.fixture(scope="module")
 def tiny_store(tiny_corpus, tmp_path_factory):
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     url = tmp_path_factory.mktemp("names") / "store"
     ingest(tiny_corpus, url, workers=1, progress=False)
     return url

@@ -7,7 +7,7 @@ import zarr
 from scipy.linalg import subspace_angles
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.pca import dense_pca, streaming_pca
+from d3dfacs.geometry.pca import dense_pca, streaming_pca
 
 RANK = 8
 SPECTRUM = np.geomspace(40.0, 2.0, RANK)

@@ -5,8 +5,9 @@ import zarr
 from scipy.spatial.transform import Rotation
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.procrustes import (align_batch, align_rigid, apply_pose, generalised_procrustes,
-                                remove_pose, robust_procrustes, rotation_angle_deg)
+from d3dfacs.geometry.procrustes import (align_batch, align_rigid, apply_pose,
+                                         generalised_procrustes, remove_pose, robust_procrustes,
+                                         rotation_angle_deg)
 
 
 def face_surface(rows=30, cols=40):

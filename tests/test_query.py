@@ -3,10 +3,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from d3dfacs.catalogue import au_code_rows, sequence_record
+from d3dfacs.store.schema import au_code_rows, sequence_record
 from d3dfacs.errors import ParameterError
 from d3dfacs.facs import parse_facs
-from d3dfacs.query import au_frequencies, parse_intensity, parse_laterality
+from d3dfacs.store.query import au_frequencies, parse_intensity, parse_laterality
 from d3dfacs.store import Store
 
 # subject, folder, coded combo (None: from the folder), frame numbers, peak frame

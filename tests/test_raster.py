@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.raster import (interpolate, px_to_uv, rasterise_faces, rasterise_interpolate,
-                            uv_to_px)
+from d3dfacs.geometry.raster import (interpolate, px_to_uv, rasterise_faces,
+                                     rasterise_interpolate, uv_to_px)
 
 
 def grid_mesh(n_rows, n_cols, x_range, y_range, jitter=0.0, seed=0):

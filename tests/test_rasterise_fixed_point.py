@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.image3d import (check_image3d_range, fixed_point_offset_mm, image3d_error_bound_mm,
-                             mesh_to_image3d, mesh_to_image3d_fixed_point)
-from d3dfacs.raster import (FixedPointRangeError, fixed_point_fits, fixed_point_int16,
-                            rasterise_fixed_point, uv_to_px)
+from d3dfacs.geometry.image3d import (check_image3d_range, fixed_point_offset_mm,
+                                      image3d_error_bound_mm, mesh_to_image3d,
+                                      mesh_to_image3d_fixed_point)
+from d3dfacs.geometry.raster import (FixedPointRangeError, fixed_point_fits, fixed_point_int16,
+                                     rasterise_fixed_point, uv_to_px)
 
 from test_image3d import face_surface, grid_faces, jittered_uvs
 

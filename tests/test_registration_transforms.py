@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from d3dfacs.cli import main
-from d3dfacs.ingest import ingest
+from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.io.bmp import write_bmp
 from d3dfacs.store import Store
 from d3dfacs.transforms import run

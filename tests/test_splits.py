@@ -8,11 +8,11 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from d3dfacs.catalogue import au_code_rows, sequence_record
+from d3dfacs.store.schema import au_code_rows, sequence_record
 from d3dfacs.errors import InputError, ParameterError
 from d3dfacs.facs import parse_facs
-from d3dfacs.splits import (fold_cost, greedy_folds, iter_batches, load, load_labelled,
-                            make_splits, read_meta, round_robin_folds, subject_counts)
+from d3dfacs.splits.make import (fold_cost, greedy_folds, iter_batches, load, load_labelled,
+                                 make_splits, read_meta, round_robin_folds, subject_counts)
 from d3dfacs.store import Store
 
 N_LANDMARKS = 47

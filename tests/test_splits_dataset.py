@@ -10,7 +10,7 @@ import pytest
 
 import d3dfacs
 from d3dfacs.errors import ParameterError
-from d3dfacs.splits import load, make_splits
+from d3dfacs.splits.make import load, make_splits
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_hf_dataset_is_an_optional_extra(vector_splits):
 
 def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, tmp_path,
                                                                  monkeypatch):
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
     work = tmp_path / "work"
     work.mkdir()

@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
-from d3dfacs.catalogue import sequence_record
+from d3dfacs.store.schema import sequence_record
 from d3dfacs.errors import SchemaError, StoreError
 from d3dfacs.facs import as_combo
 from d3dfacs.store import Store, default_chunks
@@ -78,7 +78,7 @@ def test_damaged_table_is_detected_by_checksum(tmp_path):
     store.commit({"annotations": annotations(["a/b"], [1])})
     path = store.table_paths()["annotations"]
     other = annotations(["a/b"], [2])
-    import d3dfacs.catalogue as catalogue
+    import d3dfacs.store.schema as catalogue
     with open(path, "wb") as f:
         f.write(catalogue.table_to_parquet(catalogue.conform("annotations", other)))
     with pytest.raises(StoreError, match="SHA-256 .* does not match"):
@@ -211,7 +211,7 @@ READER = textwrap.dedent("""
 
 
 def test_readers_never_see_a_half_commit(tmp_path):
-    from d3dfacs.catalogue import conform, empty_table
+    from d3dfacs.store.schema import conform, empty_table
     store = Store.create(tmp_path / "s")
     reader = subprocess.Popen([PYTHON, "-c", READER, str(tmp_path / "s")],
                               stdout=subprocess.PIPE, text=True)

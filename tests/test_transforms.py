@@ -12,9 +12,9 @@ import pytest
 
 from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError
-from d3dfacs.image3d import image3d_error_bound_mm, mesh_to_image3d
-from d3dfacs.ingest import ingest
-from d3dfacs.raster import fixed_point_int16
+from d3dfacs.geometry.image3d import image3d_error_bound_mm, mesh_to_image3d
+from d3dfacs.ingest.ingest_raw import ingest
+from d3dfacs.geometry.raster import fixed_point_int16
 from d3dfacs.store import Store
 from d3dfacs.transforms import get_transform, run
 from d3dfacs.transforms.provenance import lineage, status

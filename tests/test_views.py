@@ -13,7 +13,7 @@ import pytest
 from scipy import ndimage
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.raster import FixedPointRangeError
+from d3dfacs.geometry.raster import FixedPointRangeError
 from d3dfacs.registration import warp_codec as wc
 from d3dfacs.transforms.views import (RENDERINGS, WARP_FIELD, Renderings, open_output,
                                       view_names)
@@ -105,7 +105,7 @@ def test_codec_rejects_bad_input():
 def views_store(tiny_corpus_factory, tmp_path_factory):
     """Two tiny sequences: rasterised, aam_tps and register_global with
     ``cache_views=true`` (the renderings stored from the exact warps)."""
-    from d3dfacs.ingest import ingest
+    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
     from d3dfacs.transforms import run
     corpus = tiny_corpus_factory(subjects=1, sequences=2, n_frames=6)
@@ -209,7 +209,7 @@ def test_a_view_reads_like_an_array(views_store):
 def test_default_layout_stores_no_renderings_and_reads_views(views_store, tmp_path):
     """Without the cache: no renderings stored, the same data read, and
     materialise writes from views what it writes from the cache."""
-    from d3dfacs.materialise import materialise
+    from d3dfacs.materialise.subset import materialise
     from d3dfacs.store import Store
     from d3dfacs.transforms import run
     store = views_store

@@ -24,7 +24,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..baseline import format_table, run_baseline
+    from ..splits.baseline import format_table, run_baseline
     summary = run_baseline(args.directory, folds=args.fold, C=args.C, max_iter=args.max_iter,
                            components=args.components, progress=not args.quiet)
     print(format_table(summary))

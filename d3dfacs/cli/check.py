@@ -32,7 +32,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..check import check_store, repair_store
+    from ..store.check import check_store, repair_store
     options = storage_options(args)
     if args.repair:
         import sys

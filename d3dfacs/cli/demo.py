@@ -39,7 +39,7 @@ def run(args) -> int:
     table = status(store)
     print(table.pivot_table(index="step", columns="state", values="sequence_id",
                             aggfunc="count", fill_value=0).to_string())
-    from ..baseline import format_table
+    from ..splits.baseline import format_table
     from ..evaluation.report import HEADLINE_HEADERS
     evaluation = result.reports["evaluate"]
     print(f"\nevaluation report: {evaluation.report_path}")

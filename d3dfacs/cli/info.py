@@ -45,8 +45,8 @@ def table1_text(table) -> str:
 
 
 def run(args) -> int:
-    from ..ingest import format_error
-    from ..query import au_frequencies
+    from ..ingest.ingest_raw import format_error
+    from ..store.query import au_frequencies
     from ._common import open_store
     store = open_store(args)
     counts = summary(store)

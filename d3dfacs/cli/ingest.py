@@ -42,7 +42,7 @@ def configure(parser) -> None:
 
 def run(args) -> int:
     import sys
-    from ..ingest import ingest
+    from ..ingest.ingest_raw import ingest
     from ._common import storage_options
 
     def waiting(holder: str) -> None:

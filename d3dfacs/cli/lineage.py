@@ -42,7 +42,7 @@ def resolve_step(sequence_id: str, name: str, steps: set[str]) -> str:
 
 
 def run(args) -> int:
-    from ..materialise import lineage
+    from ..materialise.subset import lineage
     store = open_store(args)
     path = args.array
     if args.step:

@@ -48,7 +48,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..materialise import materialise
+    from ..materialise.subset import materialise
     store = open_store(args, mode="r+" if args.compute else "r")
     subject = args.subject[0] if args.subject and len(args.subject) == 1 else args.subject
     report = materialise(

@@ -40,7 +40,7 @@ def variance_table(model):
 
 
 def run(args) -> int:
-    from ..model_figures import plot_variance_explained, render_modes
+    from ..model.figures import plot_variance_explained, render_modes
     from ..names import MODEL_PREFIX
     from ..transforms.build_model import open_model
     store = open_store(args)

@@ -23,7 +23,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..model_api import resynthesise_sequence
+    from ..model.api import resynthesise_sequence
     store = open_store(args)
     written, report = resynthesise_sequence(store, args.model, args.sequence, args.out,
                                             n_components=args.components, fmt=args.format)

@@ -43,7 +43,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..splits import DEFAULT_MIN_COUNT, make_splits
+    from ..splits.make import DEFAULT_MIN_COUNT, make_splits
     result = make_splits(
         open_store(args), args.protocol, fixed=args.fixed, out=args.out, aus=args.aus,
         min_count=DEFAULT_MIN_COUNT if args.min_count is None else args.min_count,

@@ -28,7 +28,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..model_api import synthesise_obj
+    from ..model.api import synthesise_obj
     paths, textured = synthesise_obj(open_store(args), args.model, args.facs, args.out,
                                      intensity=args.intensity, texture=args.texture)
     print("wrote " + ", ".join(paths.values())

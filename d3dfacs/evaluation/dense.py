@@ -25,9 +25,9 @@ from typing import Iterable, Mapping
 import numpy as np
 import pandas as pd
 
-from ..catalogue import peak_position
+from ..store.schema import peak_position
 from ..errors import ParameterError
-from ..image3d import mesh_to_image3d
+from ..geometry.image3d import mesh_to_image3d
 from ..registration.warp import check_warp, identity_warp, resample_masked
 from ..transforms.views import open_output
 from .sources import frame_canonical_mesh, frame_numbers

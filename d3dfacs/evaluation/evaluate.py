@@ -12,9 +12,9 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from ..catalogue import peak_position
+from ..store.schema import peak_position
 from ..errors import ParameterError
-from ..model import checkerboard
+from ..model.linear import checkerboard
 from ..registration.warp import resample
 from ..transforms.base import AGGREGATE_ID
 from ..names import (DEFAULT_METHOD, DONE, MODEL_PREFIX, global_step, meshes_step, model_step,

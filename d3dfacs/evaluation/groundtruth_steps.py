@@ -46,8 +46,8 @@ import pandas as pd
 from scipy.spatial import Delaunay, cKDTree
 
 from ..errors import ParameterError
-from ..pca import dense_pca
-from ..procrustes import remove_pose
+from ..geometry.pca import dense_pca
+from ..geometry.procrustes import remove_pose
 from ..names import DONE, global_step, meshes_step, procrustes_step
 from ..transforms.register_global import default_template
 from ..transforms.views import open_output

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ParameterError
-from ..model import MorphableModel, build_model
+from ..model.linear import MorphableModel, build_model
 
 QUALITY_COLUMNS = ["n_components", "compactness", "generalisation_mm",
                    "generalisation_std_mm", "specificity_mm", "specificity_std_mm",

@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 import pandas as pd
 
-from ..catalogue import peak_position
+from ..store.schema import peak_position
 from ..errors import FacsParseError, ParameterError, SchemaError
 from ..facs import as_combo
 from ..names import PAPER_METHODS, STEP2_METHODS

@@ -6,7 +6,7 @@ Building (:func:`build_aam`):
 2. A reference frame: the mean shape scaled so that its larger extent is
    ``reference_scale`` px, triangulated (Delaunay of the mean shape unless
    ``triangles`` is given) and rasterised once with
-   :func:`d3dfacs.raster.rasterise_faces`; every covered reference pixel
+   :func:`d3dfacs.geometry.raster.rasterise_faces`; every covered reference pixel
    keeps its face and barycentric weights, so a piecewise-affine warp for a
    new landmark set is one barycentric combination per pixel plus a
    bilinear lookup.
@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import Delaunay
 
 from ..errors import ParameterError
-from ..raster import rasterise_faces
+from ..geometry.raster import rasterise_faces
 
 _MARGIN_PX = 2.0
 

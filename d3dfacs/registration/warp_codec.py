@@ -33,7 +33,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import ParameterError
-from ..raster import FixedPointRangeError
+from ..geometry.raster import FixedPointRangeError
 
 #: Node spacing, px (odd, as the first layout's ``cv2.resize`` decoding needed).
 DEFAULT_FACTOR = 9

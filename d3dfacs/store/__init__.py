@@ -35,8 +35,8 @@ import pyarrow as pa
 import zarr
 from fsspec.implementations.local import LocalFileSystem
 
-from .. import catalogue
-from ..catalogue import TABLE_NAMES, SCHEMA_VERSION
+from . import schema as catalogue
+from .schema import TABLE_NAMES, SCHEMA_VERSION
 from ..errors import ParameterError, StoreError
 from .arrays import ArrayMixin, _FreshPrefixStore, prefix_inventory
 from .catalog import CURRENT_GUARD, PUBLISHED, CatalogueMixin, CommitConflict, manifest_sha256
@@ -81,7 +81,7 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
         self._cache: dict[tuple[str, str], pa.Table] = {}
         self._zarr_store = None
         self._zarr_root = None
-        self._duckdb = None  # (catalog_version, connection), see d3dfacs.query.sql
+        self._duckdb = None  # (catalog_version, connection), see d3dfacs.store.query.sql
         # Metadata of arrays opened for reading: catalogued prefixes are
         # immutable, and on object storage each open is a round trip.
         self._arrays: dict[str, zarr.Array] = {}
@@ -204,13 +204,13 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
         if self.mode != "r+":
             raise StoreError(f"{self.url}: opened read-only; use Store.open(..., mode='r+')")
 
-    # -- queries (see d3dfacs.query) ---------------------------------------------
+    # -- queries (see d3dfacs.store.query) ---------------------------------------------
 
     def sequences(self, all_of=None, any_of=None, none_of=None, exactly=None,
                   min_intensity=None, laterality=None, subject=None, expert=None,
                   min_frames=None, max_frames=None) -> pd.DataFrame:
-        """Sequences matching AU and subject filters; see :func:`d3dfacs.query.select_sequences`."""
-        from .. import query
+        """Sequences matching AU and subject filters; see :func:`d3dfacs.store.query.select_sequences`."""
+        from . import query
         return query.select_sequences(
             self, all_of=all_of, any_of=any_of, none_of=none_of, exactly=exactly,
             min_intensity=min_intensity, laterality=laterality, subject=subject,
@@ -219,8 +219,8 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
     def frames(self, all_of=None, any_of=None, none_of=None, exactly=None,
                min_intensity=None, laterality=None, subject=None, expert=None,
                min_frames=None, max_frames=None, peak_window=None) -> pd.DataFrame:
-        """Frame rows of the matching sequences; see :func:`d3dfacs.query.select_frames`."""
-        from .. import query
+        """Frame rows of the matching sequences; see :func:`d3dfacs.store.query.select_frames`."""
+        from . import query
         return query.select_frames(
             self, all_of=all_of, any_of=any_of, none_of=none_of, exactly=exactly,
             min_intensity=min_intensity, laterality=laterality, subject=subject,
@@ -229,10 +229,10 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
 
     def sequence(self, sequence_id: str):
         """One sequence's stages by name, as xarray; see :mod:`d3dfacs.access`."""
-        from ..access import sequence
+        from ..access.front import sequence
         return sequence(self, sequence_id)
 
     def sql(self, query: str) -> pd.DataFrame:
-        """Run DuckDB SQL over the current tables; see :func:`d3dfacs.query.sql`."""
-        from .. import query as _query
+        """Run DuckDB SQL over the current tables; see :func:`d3dfacs.store.query.sql`."""
+        from . import query as _query
         return _query.sql(self, query)

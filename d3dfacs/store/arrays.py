@@ -126,7 +126,7 @@ class ArrayMixin:
             raise StoreError(f"{self.url}: no array {path!r} in zarr/") from None
         if not isinstance(node, zarr.Array):
             raise StoreError(f"{self.url}: {path!r} is a group, not an array")
-        from ..image3d import fixed_point_view  # int16 fixed-point 3D images read as mm
+        from ..geometry.image3d import fixed_point_view  # int16 fixed-point 3D images read as mm
         node = self._arrays[path] = fixed_point_view(node)
         return node
 

@@ -23,8 +23,9 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from .. import catalogue, catalogue_view
-from ..catalogue import TABLE_NAMES
+from . import schema as catalogue
+from . import current as catalogue_view
+from .schema import TABLE_NAMES
 from ..errors import ParameterError, StoreError
 from .locks import LOCK_TIMEOUT_S, _flock
 from .rows import replace_spec, rows_to_drop

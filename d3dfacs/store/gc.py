@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 from datetime import datetime
 
-from .. import catalogue
+from . import schema as catalogue
 from ..errors import StoreError
 from .paths import _now
 

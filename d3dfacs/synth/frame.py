@@ -11,7 +11,7 @@ import numpy as np
 
 from ..io.bmp import write_bmp
 from ..io.obj import write_obj
-from ..raster import uv_to_px
+from ..geometry.raster import uv_to_px
 from .actions import gaze_offset_mm
 from .face import FaceShape, landmark_params
 from .scan import Scan, cylinder_uv, posed_surface, scan_frame

@@ -25,7 +25,7 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from ..raster import rasterise_interpolate, uv_to_px
+from ..geometry.raster import rasterise_interpolate, uv_to_px
 from .actions import MOUTH_OPENING  # how far each code parts the lips (teeth show in proportion)
 from .face import (FaceShape, _name_key, eye_aperture, gauss, gauss2, lip_profile,
                    sigmoid)

@@ -286,7 +286,7 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
     workers : int or None
         Processes writing sequences in parallel (the files are the same
         whatever the number); ``None`` runs in process when the corpus is
-        too small to repay starting a pool, else on 2 (:mod:`d3dfacs.parallel`).
+        too small to repay starting a pool, else on 2 (:mod:`d3dfacs.runtime.parallel`).
     difficulty : {"easy", "paper", "hard"} or Difficulty
         Which physical mechanisms of real captures the corpus has
         (:mod:`d3dfacs.synth.difficulty`, ``schemas/raw_corpus.md``):
@@ -364,7 +364,7 @@ _FRAME_S, _FRAME_S_PER_MPX = 0.05, 0.65
 
 
 def _choose(tasks, workers: int | None):
-    from ..parallel import choose
+    from ..runtime.parallel import choose
     def seconds(task):
         rows, cols = task[7]
         return len(task[4].frames) * (_FRAME_S + _FRAME_S_PER_MPX * rows * cols / 1e6)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import image3d_array_kwargs, mask_array_kwargs
+from ..geometry.image3d import image3d_array_kwargs, mask_array_kwargs
 from ..registration.track import select_neutral
 from ..registration.warp import resample_masked
 from ..registration.warp_codec import (DEFAULT_FACTOR, DEFAULT_STEP_PX, DEFAULT_TOLERANCE_PX,

@@ -20,11 +20,11 @@ import tempfile
 
 import numpy as np
 
-from ..catalogue import peak_position
+from ..store.schema import peak_position
 from ..errors import ParameterError
-from ..model import (build_model, learn_au_displacements, load_model, save_model,
-                     texture_region, texture_size, uv_texture_samples)
-from ..pca import concatenated_blocks
+from ..model.linear import (build_model, learn_au_displacements, load_model, save_model,
+                            texture_region, texture_size, uv_texture_samples)
+from ..geometry.pca import concatenated_blocks
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
                    whole_array_chunks)
 from ..names import (DEFAULT_METHOD, DEFAULT_MODEL, DONE, MODEL_PREFIX,

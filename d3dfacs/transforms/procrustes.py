@@ -3,15 +3,15 @@ registered frame of the selection, removing head pose (rigid by default,
 similarity optional). Beyond the paper, the fit is robust: vertices that
 deform (the jaw, the mouth) are left out of the pose fit so that expression
 is not mistaken for head rotation (``rigid_fraction``; see
-:func:`d3dfacs.procrustes.robust_procrustes`). Per sequence it stores the aligned meshes, the pose
+:func:`d3dfacs.geometry.procrustes.robust_procrustes`). Per sequence it stores the aligned meshes, the pose
 removed from each frame and the RMS residual in mm before and after; for the
 selection, the Procrustes mean shape."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..pca import concatenated_blocks
-from ..procrustes import remove_pose, robust_procrustes
+from ..geometry.pca import concatenated_blocks
+from ..geometry.procrustes import remove_pose, robust_procrustes
 from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, meshes_step, procrustes_step

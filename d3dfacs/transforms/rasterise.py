@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..image3d import (FixedPointArray, check_image3d_range, fixed_point_attrs,
-                       fixed_point_offset_mm, image3d_array_kwargs,
-                       mask_array_kwargs, mesh_to_image3d, mesh_to_image3d_fixed_point)
+from ..geometry.image3d import (FixedPointArray, check_image3d_range, fixed_point_attrs,
+                                fixed_point_offset_mm, image3d_array_kwargs, mask_array_kwargs,
+                                mesh_to_image3d, mesh_to_image3d_fixed_point)
 from .base import RAW_STEP, OutputSpec, Param, Transform
 
 
@@ -136,7 +136,7 @@ class Rasterise(Transform):
 
 TRANSFORM = Rasterise(
     # Still version 1: image3d is now stored as planes with blosc-lz4
-    # (d3dfacs.image3d.DEFAULT_ENCODING, read faster by every view), but the
+    # (d3dfacs.geometry.image3d.DEFAULT_ENCODING, read faster by every view), but the
     # stored values are unchanged (tested bit for bit) and zarr.json names
     # the codecs, so outputs written before stay valid and nothing
     # downstream recomputes.

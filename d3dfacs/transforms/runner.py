@@ -29,10 +29,10 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import D3dfacsError, ParameterError, StoreError
-from ..image3d import fixed_point_view
+from ..geometry.image3d import fixed_point_view
 from ..names import (BLOCKED, DONE, FAILED, PROCRUSTES, RASTERISE, REGISTER_GLOBAL,
                      SAMPLE_MESHES, STEP2_METHODS)
-from ..parallel import Choice, choose
+from ..runtime.parallel import Choice, choose
 from ..store.codecs import with_checksum
 from ..units import cf_attrs
 from .base import (AGGREGATE_ID, RAW_STEP, AggregateTransform, Transform, fingerprint,
@@ -79,7 +79,7 @@ class RunReport:
     blocked: dict[str, str] = field(default_factory=dict)
     frames: int = 0
     seconds: float = 0.0
-    #: Where the tasks ran and why (:meth:`d3dfacs.parallel.Choice.describe`).
+    #: Where the tasks ran and why (:meth:`d3dfacs.runtime.parallel.Choice.describe`).
     executor: str = ""
 
     def table(self) -> pd.DataFrame:
@@ -389,7 +389,7 @@ def _frame_megapixels(store, tasks: list[TaskSpec]) -> float:
 
 def choose_executor(store, transform: Transform, tasks: list[TaskSpec], executor: str,
                     workers: int | None) -> Choice:
-    """In process or a process pool for these tasks (:mod:`d3dfacs.parallel`)."""
+    """In process or a process pool for these tasks (:mod:`d3dfacs.runtime.parallel`)."""
     if executor == "serial":
         return Choice(False, 1, "--serial")
     if not tasks:
@@ -465,7 +465,7 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
     workers : int, optional
         Local worker processes. ``None`` (the default) chooses: in process
         for a job of one sequence or too little work to repay starting a
-        pool, else 2 processes (:mod:`d3dfacs.parallel`). A number is obeyed.
+        pool, else 2 processes (:mod:`d3dfacs.runtime.parallel`). A number is obeyed.
     scheduler : str, optional
         A Dask scheduler address (``tcp://host:port``): run there instead.
     dask_local : int, optional

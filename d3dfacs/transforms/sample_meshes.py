@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import ParameterError
-from ..raster import px_to_uv
+from ..geometry.raster import px_to_uv
 from .base import (OutputSpec, Param, Transform, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, global_step, meshes_step

@@ -58,7 +58,7 @@ class ViewerData:
         self._lock = threading.Lock()
 
     def sequence(self, sequence_id: str):
-        from ..access import Sequence
+        from ..access.front import Sequence
         ids = set(self.store.table("sequences")["sequence_id"])
         if sequence_id not in ids:
             raise NotFound(f"no sequence {sequence_id!r}")

@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 from .raster import (DEGENERATE_AREA_PX2, FIXED_POINT_MAX_CODE, fixed_point_fill,
                      fixed_point_fits, fixed_point_int16, from_fixed_point_int16,
                      rasterise_fixed_point, rasterise_interpolate, uv_to_px)
@@ -178,7 +178,7 @@ class FixedPointImage3D:
         ``round((xyz_mm - offset_mm) / precision_mm)``, the stored values of
         :func:`image3d_array_kwargs`; uncovered pixels hold the code of 0 mm
         (of ``offset_mm`` when 0 mm is outside the range:
-        :func:`d3dfacs.raster.fixed_point_fill`).
+        :func:`d3dfacs.geometry.raster.fixed_point_fill`).
     mask, n_degenerate_faces, n_flipped_faces, coverage
         As in :class:`Image3D`.
     """
@@ -368,7 +368,7 @@ def check_image3d_range(xyz_mm: np.ndarray, precision_mm: float | None = DEFAULT
 
     ``numcodecs.FixedScaleOffset`` casts with NumPy, whose result out of
     range is undefined (it wrapped 400 mm to -255.36 mm on one machine);
-    :func:`d3dfacs.raster.fixed_point_int16` refuses such values itself, and
+    :func:`d3dfacs.geometry.raster.fixed_point_int16` refuses such values itself, and
     this tests a whole image before any of it is encoded.
 
     Parameters
@@ -459,7 +459,7 @@ def image3d_array_kwargs(precision_mm: float | None = DEFAULT_PRECISION_MM,
         Step of the fixed-point encoding; the storable range is
         ``offset_mm +- 32767 * precision_mm`` (+-327.67 mm at 0.01 mm).
         A write through :func:`fixed_point_view` refuses values outside it
-        (:class:`d3dfacs.raster.FixedPointRangeError`), before anything is
+        (:class:`d3dfacs.geometry.raster.FixedPointRangeError`), before anything is
         written; :func:`check_image3d_range` tests data beforehand.
     shape : (rows, cols) or (frames, rows, cols, 3)
         Frame size, or the whole array's shape.
@@ -605,12 +605,12 @@ class FixedPointArray:
         if stored.dtype.kind not in "iu":
             return (stored / self.scale + self.offset).astype(np.float32)
         # float32(stored / scale + offset) in float64, fused into one pass
-        # (d3dfacs.raster.from_fixed_point_int16: bit-identical, ~30x faster).
+        # (d3dfacs.geometry.raster.from_fixed_point_int16: bit-identical, ~30x faster).
         return from_fixed_point_int16(stored, self.scale, self.offset)
 
     def encode(self, xyz_mm) -> np.ndarray:
         """The int16 codes of ``xyz_mm`` (float32 arithmetic, as NumPy's; fused
-        into one pass by :func:`d3dfacs.raster.fixed_point_int16`, which
+        into one pass by :func:`d3dfacs.geometry.raster.fixed_point_int16`, which
         refuses, naming this array, any value outside ``offset +- 32767``
         steps: a cast would give a machine-dependent code)."""
         return fixed_point_int16(np.asarray(xyz_mm, dtype=np.float32), self.offset, self.scale,

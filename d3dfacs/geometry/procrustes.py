@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 from .pca import iter_blocks
 
 __all__ = ["align_rigid", "align_batch", "pose_matrix", "apply_pose", "remove_pose",

@@ -30,10 +30,10 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 import pandas as pd
 
-from . import __version__
-from .errors import ParameterError, SchemaError, StoreError
-from .facs import as_combo
-from .pca import PCAResult, streaming_pca
+from .. import __version__
+from ..errors import ParameterError, SchemaError, StoreError
+from ..facs import as_combo
+from ..geometry.pca import PCAResult, streaming_pca
 
 __all__ = ["LinearModel", "MorphableModel", "AUBasis", "build_model", "save_model",
            "load_model", "list_models", "parameterise_sequence", "resynthesise",
@@ -598,7 +598,7 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
         Share of variance to keep when the count is not given.
     name : str
     method, block_size, seed, max_components
-        Passed to :func:`d3dfacs.pca.streaming_pca`.
+        Passed to :func:`d3dfacs.geometry.pca.streaming_pca`.
     texture_shape : tuple, optional
         Shape of one texture sample (default ``(n, 3)``).
     provenance : mapping, optional
@@ -949,7 +949,7 @@ def export_textured_obj(mesh: np.ndarray, faces: np.ndarray, uv: np.ndarray,
     """
     import cv2
 
-    from .io.obj import write_obj
+    from ..io.obj import write_obj
 
     out_path = os.fspath(out_path)
     stem, _ = os.path.splitext(out_path)

@@ -38,11 +38,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .errors import InputError, ParameterError, SchemaError, StoreError
-from .facs import vocabulary
+from ..errors import InputError, ParameterError, SchemaError, StoreError
+from ..facs import vocabulary
 from .features import FeatureSource, parse_feature_source
-from .materialise import sha256_file
-from .outdir import check_out, mark
+from ..materialise.subset import sha256_file
+from ..runtime.outdir import check_out, mark
 
 FORMAT = "d3dfacs-splits"
 FORMAT_VERSION = 1
@@ -764,7 +764,7 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
         A protocol that cannot be met (see :func:`assign_folds` and
         :func:`check_learnable`) or a bad argument.
     """
-    from .store import Store
+    from ..store import Store
     if isinstance(store, (str, os.PathLike)):
         store = Store.open(store)
     if fixed is not None:
@@ -936,7 +936,7 @@ def _store_urls(store, out: Path) -> dict:
 def _open_recorded_store(directory: Path, meta: dict):
     """The store a folder's reference features point into: ``store_url``,
     else ``store_url_relative`` from the folder (a moved pair)."""
-    from .store import Store
+    from ..store import Store
     candidates = [meta["store_url"]]
     if meta.get("store_url_relative"):
         candidates.append(os.path.join(os.path.abspath(directory), meta["store_url_relative"]))
@@ -1133,6 +1133,6 @@ def iter_batches(directory, fold: int = 0, split: str = "train", batch_size: int
 
 def open(directory, fold: int = 0, part: str = "train", *, store=None):  # noqa: A001
     """One fold's ``part`` (``"train"``/``"test"``) as a Dataset with ``len``
-    and ``[i] -> (x, y)``; see :class:`d3dfacs.splits_dataset.SplitDataset`."""
-    from .splits_dataset import SplitDataset
+    and ``[i] -> (x, y)``; see :class:`d3dfacs.splits.dataset.SplitDataset`."""
+    from .dataset import SplitDataset
     return SplitDataset(directory, fold, part, store=store)

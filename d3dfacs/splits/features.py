@@ -41,9 +41,9 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
-from .errors import ParameterError, SchemaError
-from .names import DONE, meshes_step, model_step
-from .transforms.views import open_path
+from ..errors import ParameterError, SchemaError
+from ..names import DONE, meshes_step, model_step
+from ..transforms.views import open_path
 
 KINDS = ("landmarks", "model", "meshes", "textures", "groundtruth-landmarks")
 VECTOR_KINDS = ("landmarks", "model", "groundtruth-landmarks")
@@ -260,7 +260,7 @@ def relative_to_first(rows: np.ndarray, first: np.ndarray) -> np.ndarray:
     rows = np.asarray(rows, dtype=np.float64)
     first = np.asarray(first, dtype=np.float64)
     if rows.ndim == 3 and rows.shape[-1] == 3:
-        from .procrustes import align_batch
+        from ..geometry.procrustes import align_batch
         R, t, _ = align_batch(rows, first)
         aligned = np.einsum("fij,fnj->fni", R, rows) + t[:, None, :]
         return aligned - first[None]

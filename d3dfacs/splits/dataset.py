@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 
 
 class SplitDataset:
@@ -31,7 +31,7 @@ class SplitDataset:
     """
 
     def __init__(self, directory, fold: int = 0, part: str = "train", *, store=None):
-        from .splits import _fold_subjects, open_labelled
+        from .make import _fold_subjects, open_labelled
         if part not in ("train", "test"):
             raise ParameterError(f"part must be 'train' or 'test', not {part!r}")
         folder = open_labelled(directory, store=store)

@@ -53,7 +53,7 @@ def publish(store, manifest: dict) -> list[str]:
     Returns the names of the tables copied. A failure is logged, not raised:
     the commit itself is already complete, and the next one retries.
     """
-    from .catalogue import manifest_to_bytes
+    from .schema import manifest_to_bytes
     try:
         before = _published(store).get("tables", {})
         copied = []

@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .errors import ParameterError, StoreError
+from ..errors import ParameterError, StoreError
 
 MARKER = ".d3dfacs-output"
 

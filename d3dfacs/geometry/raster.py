@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 
 # Pixels exactly on a shared edge belong to both triangles; the later face
 # wins. A small tolerance keeps pixels on an edge from falling through the
@@ -130,7 +130,7 @@ def _rasterise_fixed_point(points, faces, faces_xyz, xyz, height, width, offset,
         if not ok:
             continue
         # Pixel y runs down while t runs up: a negative pixel-space area is
-        # counter-clockwise in (s, t), as in d3dfacs.image3d._winding.
+        # counter-clockwise in (s, t), as in d3dfacs.geometry.image3d._winding.
         if inv_area < 0:
             n_ccw += 1
         else:
@@ -422,7 +422,7 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     Interpolated values lie between their corners' (up to the edge
     tolerance), so every code fits int16 if every row of ``xyz`` is finite
     and within ``32766 / scale`` of ``offset``; callers must check that
-    (:func:`d3dfacs.image3d.mesh_to_image3d_fixed_point` does), as a value
+    (:func:`d3dfacs.geometry.image3d.mesh_to_image3d_fixed_point` does), as a value
     outside the range would wrap.
 
     Parameters
@@ -451,14 +451,14 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     codes : (height, width, 3) int16
         Uncovered pixels hold :func:`fixed_point_fill`. A view of x, y, z planes
         (``codes.transpose(2, 0, 1)`` is C-contiguous), the order of the
-        stored chunks (:func:`d3dfacs.image3d.image3d_array_kwargs`), so
+        stored chunks (:func:`d3dfacs.geometry.image3d.image3d_array_kwargs`), so
         that zarr writes ``codes[None]`` as a whole chunk without a
         transposing copy.
     mask : (height, width) bool
         Pixels some non-degenerate face covers.
     n_ccw, n_cw : int
         Non-degenerate faces counter-clockwise and clockwise in OBJ
-        ``(s, t)`` (:func:`d3dfacs.image3d.uv_face_orientation` > 0, < 0).
+        ``(s, t)`` (:func:`d3dfacs.geometry.image3d.uv_face_orientation` > 0, < 0).
     """
     height, width = _shape(shape)
     points_px = _points(points_px)

@@ -14,7 +14,7 @@ the pipeline, and writes them where the next tool opens them directly:
     ``<step>/<array>`` (``raw/texture``, ``rasterise/image3d``).
 ``format="obj"`` / ``"ply"`` / ``"glb"``
     One mesh per frame, ``<subject>/<folder>/<step>/<frame>.obj``, with its
-    appearance (:mod:`d3dfacs.mesh_export`: OBJ + MTL + PNG texture or
+    appearance (:mod:`d3dfacs.materialise.mesh_export`: OBJ + MTL + PNG texture or
     vertex colours, PLY with UVs and colours, GLB with colours).
 
 File formats get a ``manifest.csv`` (one row per file, with its SHA-256)
@@ -53,15 +53,15 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from . import __version__
-from .errors import D3dfacsError, ParameterError, StoreError
-from .names import (DEFAULT_METHOD, DONE, MISSING, RAW as RAW_STEP, STEP2_METHODS as METHODS,
-                    global_step, meshes_step, procrustes_step)
-from .image3d import fixed_point_view
-from .outdir import check_out, confined, mark
+from .. import __version__
+from ..errors import D3dfacsError, ParameterError, StoreError
+from ..names import (DEFAULT_METHOD, DONE, MISSING, RAW as RAW_STEP, STEP2_METHODS as METHODS,
+                     global_step, meshes_step, procrustes_step)
+from ..geometry.image3d import fixed_point_view
+from ..runtime.outdir import check_out, confined, mark
 # parent_of and holds_raw are re-exported: the subset record is part of this API.
-from .subset import LINEAGE_FILE, LINEAGE_FORMAT, PARENT_ATTR, holds_raw, parent_of
-from .transforms.views import open_output, open_path, view_names
+from ..store.subset import LINEAGE_FILE, LINEAGE_FORMAT, PARENT_ATTR, holds_raw, parent_of
+from ..transforms.views import open_output, open_path, view_names
 
 FORMATS = ("store", "npz", "obj", "ply", "glb")
 MANIFEST_COLUMNS = ["sequence_id", "subject", "combo", "frame", "frame_index", "path",
@@ -208,8 +208,8 @@ def lineage(store, array_path: str, *, follow_parent: bool = True) -> list[dict]
     list of dict
         Newest first; each entry has a ``store`` key naming where it was found.
     """
-    from .store import Store
-    from .transforms.provenance import lineage as store_lineage
+    from ..store import Store
+    from ..transforms.provenance import lineage as store_lineage
 
     chain = []
     parent = parent_of(store)
@@ -237,7 +237,7 @@ def lineage(store, array_path: str, *, follow_parent: bool = True) -> list[dict]
 # -- selection and readiness ------------------------------------------------------
 
 def _open(store):
-    from .store import Store
+    from ..store import Store
     if isinstance(store, Store):
         return store
     return Store.open(store, mode="r")
@@ -257,7 +257,7 @@ def _query(where, any_of, none_of, subject) -> dict:
 
 def _needed(parent, stage: Stage, selection: pd.DataFrame) -> pd.DataFrame:
     """The stage's required outputs that are not ``done`` for the selection."""
-    from .transforms.provenance import status
+    from ..transforms.provenance import status
 
     ids = list(selection["sequence_id"])
     if not stage.steps:
@@ -291,7 +291,7 @@ def _missing_message(parent, stage: Stage, missing: pd.DataFrame) -> str:
 
 def _compute_plan(parent, stage: Stage, selection: pd.DataFrame) -> list[tuple]:
     """(transform, params, rows) to run, in order, to produce the stage."""
-    from .transforms.register_global import default_template
+    from ..transforms.register_global import default_template
 
     if stage.kind == "rasterised":
         return [("rasterise", {}, selection)]
@@ -310,7 +310,7 @@ def _compute_plan(parent, stage: Stage, selection: pd.DataFrame) -> list[tuple]:
 
 def _compute(parent, stage: Stage, selection: pd.DataFrame, *, executor: str, workers: int,
              progress: bool) -> list[str]:
-    from .transforms import run
+    from ..transforms import run
 
     writable = parent if parent.mode == "r+" else _reopen(parent, "r+")
     lines = []
@@ -323,7 +323,7 @@ def _compute(parent, stage: Stage, selection: pd.DataFrame, *, executor: str, wo
 
 
 def _reopen(store, mode: str):
-    from .store import Store
+    from ..store import Store
     return Store.open(store.url, storage_options=store.storage_options or None, mode=mode)
 
 
@@ -833,7 +833,7 @@ def _by_sequence(items: Sequence[_Item]) -> dict[str, list[_Item]]:
 def _write_store(parent, stage: Stage, selection, items, derived_rows, record, partial: Path,
                  report: MaterialiseReport, progress: bool) -> None:
     import zarr
-    from .store import Store
+    from ..store import Store
 
     listings = [(item, _list_files(parent, item.prefix)) for item in items]
     total = sum(sum(files.values()) for _, files in listings)

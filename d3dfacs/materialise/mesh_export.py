@@ -27,8 +27,8 @@ import os
 
 import numpy as np
 
-from .errors import ParameterError
-from .raster import uv_to_px
+from ..errors import ParameterError
+from ..geometry.raster import uv_to_px
 
 MESH_FORMATS = ("obj", "ply", "glb")
 
@@ -99,7 +99,7 @@ def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=N
         return _export_obj(path_stem, vertices, uvs, faces_v, faces_vt, texture, colours, header)
     if fmt == "glb":
         return _export_glb(path_stem, vertices, faces_v, colours)
-    from .io.ply import write_ply
+    from ..io.ply import write_ply
     per_vertex = None if uvs is None else vertex_uvs(len(vertices), faces_v, faces_vt, uvs)
     if colours is None and texture is not None and per_vertex is not None:
         colours = texture_colours(texture, np.nan_to_num(per_vertex))
@@ -108,7 +108,7 @@ def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=N
 
 
 def _export_obj(stem, vertices, uvs, faces_v, faces_vt, texture, colours, header) -> list[str]:
-    from .io.obj import write_obj
+    from ..io.obj import write_obj
     name = os.path.basename(stem)
     written = []
     material = None

@@ -38,11 +38,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from . import catalogue
-from .errors import D3dfacsError, FacsParseError, InputError, ParameterError, StoreError
-from .facs import parse_facs
-from .parallel import Choice, choose
-from .store import Store
+from ..store import schema as catalogue
+from ..errors import D3dfacsError, FacsParseError, InputError, ParameterError, StoreError
+from ..facs import parse_facs
+from ..runtime.parallel import Choice, choose
+from ..store import Store
 
 #: Bump when the arrays written for the same sources change meaning.
 LAYOUT_VERSION = 1
@@ -358,7 +358,7 @@ def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
     if target is not None:
         return {}, [_error_row(f"links outside the RAW tree (to {target}); not read",
                                "coding_sheet", path="facs_coding.csv")], {}
-    from .io.coding_sheet import read_coding_sheet
+    from ..io.coding_sheet import read_coding_sheet
     try:
         table, problems = read_coding_sheet(path)
     except InputError as error:  # unreadable header: sequences keep their folder codes
@@ -696,8 +696,8 @@ def _write_sequence(store: Store, spec: SequenceSpec, prefix: str,
 
 
 def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
-    from .io.bmp import read_bmp
-    from .io.obj import read_obj
+    from ..io.bmp import read_bmp
+    from ..io.obj import read_obj
     vertices, uvs, faces_v, faces_vt, rows = [], [], [], [], []
     texture = None
     first_shape = None
@@ -754,7 +754,7 @@ def _write_obj(store, group, spec, raw, checksums, arrays) -> list[dict]:
 
 
 def _write_flame(store, group, spec, raw, checksums, arrays) -> list[dict]:
-    from .io.ply import read_ply
+    from ..io.ply import read_ply
     stacked, rows, faces = [], [], None
     for index, files in enumerate(spec.frames):
         path = raw / files.mesh
@@ -820,7 +820,7 @@ def _read_groundtruth(spec, raw, arrays, n_vertices) -> None:
 
 
 def _read_annotations(spec, raw, arrays) -> list[dict]:
-    from .io.landmarks import read_pts
+    from ..io.landmarks import read_pts
     points, frames, rows = [], [], []
     for frame, rel in spec.annotations:
         landmarks = np.asarray(read_pts(raw / rel, source=rel), dtype=np.float32)
@@ -871,7 +871,7 @@ def ingest(raw: "str | os.PathLike", store_url: "str | os.PathLike", *, format: 
         Processes; each task reads and writes one sequence. ``<= 1`` runs in
         this process; ``None`` (the default) runs in process when the corpus
         is too small to repay starting a pool, else on 2 processes
-        (:mod:`d3dfacs.parallel`).
+        (:mod:`d3dfacs.runtime.parallel`).
     progress : bool
         Show a tqdm bar (sequences, frames/s).
     name_pattern : str, optional
@@ -1077,7 +1077,7 @@ INGEST_FIXED_FRAME_S = 0.005
 
 
 def _choose_executor(specs: list[SequenceSpec], workers: int | None) -> Choice:
-    """In process or a pool (:func:`d3dfacs.parallel.choose`), from the
+    """In process or a pool (:func:`d3dfacs.runtime.parallel.choose`), from the
     first frame's file sizes; unchanged sequences are counted as work too
     (their files are hashed), which errs toward a pool."""
     if not specs:

@@ -27,7 +27,7 @@ kind                   meaning
 =====================  =========================================================
 
 A materialised subset that left its sequences' raw arrays in its parent
-(``meshes:``; :func:`d3dfacs.subset.holds_raw`) is checked for what it holds:
+(``meshes:``; :func:`d3dfacs.store.subset.holds_raw`) is checked for what it holds:
 those raw prefixes are not looked for, and a note says so.
 
 Repair (:func:`repair_store`) holds the store's writer lock, plans first
@@ -52,13 +52,13 @@ from typing import Iterable, Mapping
 import pandas as pd
 import pyarrow as pa
 
-from . import catalogue
-from .catalogue import TABLE_NAMES
-from .errors import D3dfacsError, StoreError
+from . import schema as catalogue
+from .schema import TABLE_NAMES
+from ..errors import D3dfacsError, StoreError
 from .subset import PARENT_ATTR, holds_raw
-from .names import DONE
-from .store import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
-from .store.codecs import chunk_crc, crc_matches
+from ..names import DONE
+from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
+from .codecs import chunk_crc, crc_matches
 
 QUARANTINE = "_quarantine"
 
@@ -414,8 +414,8 @@ def _rollback_problems(store: Store, manifest: Mapping) -> list[Problem]:
 
 def _name_problems(tables: Mapping) -> list[Problem]:
     """Subject and folder values that exports would turn into paths: each must
-    be one plain name (see :func:`d3dfacs.outdir.confined`)."""
-    from .outdir import confined
+    be one plain name (see :func:`d3dfacs.runtime.outdir.confined`)."""
+    from ..runtime.outdir import confined
     problems = []
     if "sequences" not in tables:
         return problems

@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 from typing import Mapping
 
-from .errors import StoreError
-from .names import RAW
+from ..errors import StoreError
+from ..names import RAW
 
 #: Root Zarr group attribute (and ``catalog/LINEAGE.json``) of a materialised store.
 PARENT_ATTR = "d3dfacs_materialised"
@@ -36,7 +36,7 @@ def parent_of(store_or_path) -> dict:
         ``query``, ``stage``, ``steps``, ``format``, ``sequences``,
         ``created_at``, ``code_version``; empty when it was not materialised.
     """
-    from .store import Store
+    from . import Store
 
     if isinstance(store_or_path, Store):
         record = store_or_path.zarr_root.attrs.asdict().get(PARENT_ATTR)

@@ -24,9 +24,9 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from .catalogue import MAX_MASK_CODE, au_mask
-from .errors import FacsParseError, ParameterError
-from .facs import INTENSITIES, LATERALITIES, ActionCode, as_combo
+from .schema import MAX_MASK_CODE, au_mask
+from ..errors import FacsParseError, ParameterError
+from ..facs import INTENSITIES, LATERALITIES, ActionCode, as_combo
 
 def parse_tokens(value, label: str = "codes") -> tuple[ActionCode, ...] | None:
     """The action codes of a FACS string (``"L4+12C"``), a number or a list,
@@ -422,7 +422,7 @@ def au_frequencies(store) -> pd.DataFrame:
         where it has one, else the FACS 2002 name) and ``total``, one row per
         code that occurs, ascending.
     """
-    from .facs import vocabulary
+    from ..facs import vocabulary
     au_codes = store.arrow_table("au_codes")
     pairs = au_codes.select(["sequence_id", "code"]).group_by(["sequence_id", "code"]).aggregate([])
     counts = pairs.group_by("code").aggregate([("sequence_id", "count")]).to_pandas()

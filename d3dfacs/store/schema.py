@@ -27,8 +27,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .errors import SchemaError, StoreError
-from .facs import FacsCombo, vocabulary
+from ..errors import SchemaError, StoreError
+from ..facs import FacsCombo, vocabulary
 
 SCHEMA_VERSION = 1
 MANIFEST_FORMAT = "d3dfacs-catalog"

@@ -3,7 +3,7 @@
 Renders are orthographic, frontal (looking down -z at the face, x to the
 subject's left shown on the image's right as a camera sees it), shaded by a
 headlight with Lambert's law. Faces are rasterised with
-:func:`d3dfacs.raster.rasterise_faces`; occlusion is resolved by drawing
+:func:`d3dfacs.geometry.raster.rasterise_faces`; occlusion is resolved by drawing
 back-to-front (the painter's algorithm: the rasteriser keeps the last face
 to cover a pixel) after culling faces that look away from the camera.
 """
@@ -14,8 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import ParameterError
-from .raster import interpolate, rasterise_faces
+from ..errors import ParameterError
+from ..geometry.raster import interpolate, rasterise_faces
 
 __all__ = ["plot_variance_explained", "render_modes", "render_mesh", "vertex_normals"]
 

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .errors import ParameterError
-from .names import DONE, model_step, procrustes_step
-from .model import resynthesis_report, resynthesise
+from ..errors import ParameterError
+from ..names import DONE, model_step, procrustes_step
+from .linear import resynthesis_report, resynthesise
 
 
 def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.ndarray, str]:
@@ -35,9 +35,9 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
         the re-synthesis with the sequence's aligned registered meshes: error
         in mm and storage ratio against the number of components.
     """
-    from .io.obj import write_obj
-    from .io.ply import write_ply
-    from .transforms.build_model import open_model
+    from ..io.obj import write_obj
+    from ..io.ply import write_ply
+    from ..transforms.build_model import open_model
     full_model = open_model(store, model_name)
     b_t, aligned_step = sequence_parameters(store, model_name, sequence_id)
     model = full_model
@@ -90,8 +90,8 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
         is False when ``texture="model"`` fell back to the checkerboard (the
         model has no UV texture model).
     """
-    from .model import export_textured_obj, model_texture_image
-    from .transforms.build_model import open_model
+    from .linear import export_textured_obj, model_texture_image
+    from ..transforms.build_model import open_model
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
     model = open_model(store, model_name)

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .errors import ParameterError
+from ..errors import ParameterError
 
 SUMMARY_COLUMNS = ["au", "f1", "auc", "f1_chance", "prevalence", "n_test_pos", "n_test",
                    "n_folds"]
@@ -251,7 +251,7 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
         ``attrs["per_fold"]`` holds the per-fold table (with each fold's
         ``n_components``, 0 for ``"all"``).
     """
-    from .splits import open_labelled, read_meta
+    from .make import open_labelled, read_meta
     directory = Path(directory)
     meta = read_meta(directory)
     if meta.get("features") is None:

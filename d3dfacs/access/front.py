@@ -14,7 +14,7 @@ model after a colon: ``raw``, ``rasterise``, each Step-2 method (``lk``,
 ``aam_tps``, ...), ``global:<method>``, ``meshes:<method>``,
 ``procrustes:<method>``, ``model:<name>``; only those the current catalogue
 holds for the sequence are listed (no ``raw`` in a ``meshes:`` subset, which
-left the raw arrays in its parent: :func:`d3dfacs.subset.holds_raw`).
+left the raw arrays in its parent: :func:`d3dfacs.store.subset.holds_raw`).
 
 Every Dataset has
 
@@ -42,9 +42,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ParameterError
-from .names import DONE, stage_name, step_of
-from .units import cf_attrs
+from ..errors import ParameterError
+from ..names import DONE, stage_name, step_of
+from ..units import cf_attrs
 
 #: D3DFACS capture rate (Cosker et al. 2011, Section 3: 60 frames per second).
 FRAME_RATE_HZ = 60.0
@@ -59,7 +59,7 @@ def open_store(url, *, storage_options: Mapping | None = None, mode: str = "r"):
 
     Same as :meth:`d3dfacs.store.Store.open`.
     """
-    from .store import Store
+    from ..store import Store
     return Store.open(url, storage_options=storage_options, mode=mode)
 
 
@@ -87,7 +87,7 @@ class Sequence:
         self.row = hit.iloc[0].to_dict()
         derived = store.table("derived")
         mine = derived[(derived["sequence_id"] == sequence_id) & (derived["status"] == DONE)]
-        from .subset import holds_raw, parent_of
+        from ..store.subset import holds_raw, parent_of
         self._parent = parent_of(store)  # {} unless the store is a materialised subset
         # A meshes: subset catalogues the raw prefix but left its arrays in the parent.
         self.prefixes = {"raw": self.row["array_prefix"]} if holds_raw(self._parent) else {}
@@ -198,7 +198,7 @@ def stage_dataset(store, prefix: str, frames: np.ndarray, attrs: Mapping | None 
     variables = {path.replace("/", "_"): _variable(path, node, len(frames))
                  for path, node in sorted(group.members(max_depth=None))
                  if not hasattr(node, "members")}
-    from .transforms.views import open_output, view_names  # renderings computed on read
+    from ..transforms.views import open_output, view_names  # renderings computed on read
     for name in view_names(store, prefix):
         variables[name] = _view_variable(open_output(store, prefix, name))
     mask = variables.get("mask")
@@ -234,7 +234,7 @@ def _coordinates(dataset, frames: np.ndarray) -> dict:
             coords[texture] = xr.Variable(dim, value if dim == "u" else 1.0 - value, {
                 "units": "1", "long_name": f"OBJ texture coordinate {texture} of the pixel centre"})
     if "landmark" in sizes:
-        from .synth.face import LANDMARK_NAMES
+        from ..synth.face import LANDMARK_NAMES
         if sizes["landmark"] == len(LANDMARK_NAMES):
             coords["landmark"] = xr.Variable("landmark", list(LANDMARK_NAMES), {"units": "1"})
     for dim, labels in _LABELS.items():

@@ -37,7 +37,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 
 __all__ = ["PCAResult", "streaming_pca", "iter_blocks", "dense_pca", "components_for_variance",
            "GRAM_MAX_SAMPLES", "METHODS"]
