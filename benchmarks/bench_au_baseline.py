@@ -111,7 +111,7 @@ def main(argv=None):
     for source in sources:
         directory = out / f"splits_{source.replace(':', '_').replace('@', '_')}"
         result = make_splits(store, protocol, out=directory, features=source, frames="apex:2",
-                             min_count=min_count)
+                             min_count=min_count, overwrite=True)
         assignment = result.labels[["sequence_id", "frame", "fold"]].reset_index(drop=True)
         if labels is None:
             labels = assignment
@@ -119,7 +119,8 @@ def main(argv=None):
             raise SystemExit(f"{source}: different rows or folds from {sources[0]}")
         for rule in rules:
             started = time.perf_counter()
-            summary = run_baseline(directory, components=rule, write=rule == rules[0])
+            summary = run_baseline(directory, components=rule, write=rule == rules[0],
+                                   overwrite=True)
             tables[(source, rule)] = summary.set_index("au")
             folds[(source, rule)] = per_fold_means(summary.attrs["per_fold"])
             ks = summary.attrs["per_fold"].groupby("fold")["n_components"].first().tolist()

@@ -48,7 +48,7 @@ def one_seed(root: Path, seed: int, args) -> tuple[pd.DataFrame, dict]:
         if report.computed:
             seconds[method] = report.seconds / max(report.frames, 1)
     result = evaluate(store.refresh(), methods=METHODS, out=root / f"seed{seed}" / "report",
-                      frame_step=args.frame_step)
+                      frame_step=args.frame_step, overwrite=True)
     t2 = result.tables["table2"][["combo", "sequence_id"]]
     landmarks = result.tables["table2"].melt(
         id_vars=["combo", "sequence_id"], value_vars=[f"{m}_px_1024" for m in METHODS],

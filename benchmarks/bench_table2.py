@@ -123,7 +123,7 @@ def run_ablation(args, out: Path) -> int:
         store = build_seed(out / name, 0, args, timings, difficulty=level,
                            steps=ABLATION_STEPS)
         result = evaluate(store, methods="lk,lk_tps,aam_tps", out=out / name / "report",
-                          frame_step=args.frame_step, figure4_sequences=0)
+                          frame_step=args.frame_step, figure4_sequences=0, overwrite=True)
         t2 = result.tables["table2"]
         diff = result.tables["difficulty"]
         rows.append({"variant": name, **{f"median_{m}_px": float(t2[f"{m}_px_1024"].median())
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     stores = [build_seed(out / f"seed{seed}", seed, args, timings) for seed in range(args.seeds)]
     phase = time.perf_counter()
     result = evaluate_seeds(stores, out=out / "report", frame_step=args.frame_step,
-                            figure4_sequences=1, progress=False)
+                            figure4_sequences=1, overwrite=True, progress=False)
     timings["evaluate"] = time.perf_counter() - phase
     tables = result.tables
     table = table2_text(tables)

@@ -42,9 +42,12 @@ import numpy as np
 import pandas as pd
 
 from .errors import ParameterError
+from .outdir import check_files, staged_files
 
 SUMMARY_COLUMNS = ["au", "f1", "auc", "f1_chance", "prevalence", "n_test_pos", "n_test",
                    "n_folds"]
+#: What :func:`run_baseline` writes into the splits folder.
+OUTPUT_FILES = ("baseline.csv", "baseline_folds.csv", "baseline_f1.png")
 #: Training-fold PCA sizes the inner cross-validation tries (capped at the rank).
 COMPONENT_GRID = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128)
 #: At most this many inner (subject-disjoint) folds choose ``k``.
@@ -222,7 +225,7 @@ def _check_components(components) -> "str | int":
 
 def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
                  components: "str | int" = "cv", write: bool = True, store=None,
-                 progress: bool = False) -> pd.DataFrame:
+                 overwrite: bool = False, progress: bool = False) -> pd.DataFrame:
     """Train and score the baseline on every fold of a splits folder.
 
     Parameters
@@ -238,9 +241,13 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
         standardised), or fixed.
     write : bool
         Write ``DIR/baseline.csv`` (this table), ``DIR/baseline_folds.csv``
-        (per fold and AU) and the bar chart ``DIR/baseline_f1.png``.
+        (per fold and AU) and the bar chart ``DIR/baseline_f1.png``, all
+        three or none (:func:`d3dfacs.outdir.staged_files`).
     store : Store, optional
         For reference features.
+    overwrite : bool
+        Replace the files of an earlier baseline (else they are an error,
+        raised before any training).
 
     Returns
     -------
@@ -264,6 +271,9 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
     if unknown:
         raise ParameterError(f"{directory}: no folds {unknown}; folds are {meta['folds']}")
     components = _check_components(components)
+    outputs = [directory / name for name in OUTPUT_FILES]
+    if write:
+        check_files(outputs, overwrite=overwrite, option="baseline")
     folder = open_labelled(directory, store=store)
     rows = []
     from tqdm.auto import tqdm
@@ -285,10 +295,11 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
     summary = _summarise(per_fold, [f"AU{c}" for c in codes])
     summary.attrs["per_fold"] = per_fold
     if write:
-        summary.to_csv(directory / "baseline.csv", index=False, float_format="%.4f")
-        per_fold.to_csv(directory / "baseline_folds.csv", index=False, float_format="%.4f")
-        plot_f1(summary, directory / "baseline_f1.png",
-                title=f"{meta['protocol']}, features {meta['features']['source']}")
+        with staged_files(outputs, overwrite=overwrite, option="baseline") as staged:
+            summary.to_csv(staged[0], index=False, float_format="%.4f")
+            per_fold.to_csv(staged[1], index=False, float_format="%.4f")
+            plot_f1(summary, staged[2],
+                    title=f"{meta['protocol']}, features {meta['features']['source']}")
     return summary
 
 

@@ -67,7 +67,8 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     Parameters
     ----------
     out_dir : path
-        Receives ``raw/`` (the D3DFACS-format tree) and ``store/``.
+        Receives ``raw/`` (the D3DFACS-format tree) and ``store/``; a rerun
+        replaces the reports and splits folders it wrote there before.
     preset : str
         Synthetic preset (``tiny``, ``small``, ...).
     seed : int
@@ -103,7 +104,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         result.reports[step] = report
     result.reports["evaluate"] = _timed(
         result, "evaluate", evaluate, store.refresh(), out=out_dir / "report",
-        model=DEFAULT_MODEL, frame_step=2, progress=progress)
+        model=DEFAULT_MODEL, frame_step=2, overwrite=True, progress=progress)
     report = _timed(result, f"{BUILD_MODEL} ({AU_MODEL}, {AU_MODEL_COMPONENTS} components)",
                     build_au_model, store, workers=workers, progress=progress)
     print(report.summary_line())
@@ -117,6 +118,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         result.reports[f"splits {key}"] = _timed(
             result, f"splits {result.protocol} ({label})", make_splits, store.refresh(),
             result.protocol, out=directory, features=features, frames="apex:2",
-            min_count=min_count)
-        result.reports[key] = _timed(result, f"baseline ({label})", run_baseline, directory)
+            min_count=min_count, overwrite=True)
+        result.reports[key] = _timed(result, f"baseline ({label})", run_baseline, directory,
+                                     overwrite=True)
     return result

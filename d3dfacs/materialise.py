@@ -24,7 +24,8 @@ How it stays safe and small:
 
 - everything is written into a sibling folder ``OUT.partial-<token>`` that
   is renamed to ``OUT`` only when complete, and removed on any failure, so
-  a half-materialised subset is never left behind;
+  a half-materialised subset is never left behind
+  (:func:`d3dfacs.outdir.staged_out`);
 - arrays are copied file by file (Zarr chunk objects, through a 1 MiB
   buffer) and every copied chunk is then decoded once, so a damaged source
   chunk fails the copy instead of being passed on; no array is ever held
@@ -41,7 +42,6 @@ import json
 import os
 import shutil
 import time
-import uuid
 import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -58,7 +58,7 @@ from .errors import D3dfacsError, ParameterError, StoreError
 from .names import (DEFAULT_METHOD, DONE, MISSING, RAW as RAW_STEP, STEP2_METHODS as METHODS,
                     global_step, meshes_step, procrustes_step)
 from .image3d import fixed_point_view
-from .outdir import check_out, confined, mark
+from .outdir import check_out, confined, staged_out
 from .transforms.views import open_output, open_path, view_names
 
 #: Root Zarr group attribute (and ``catalog/LINEAGE.json``) of a materialised store.
@@ -811,37 +811,16 @@ def materialise(store, *, where=None, any_of=None, none_of=None, subject=None,
                              computed)
     report = MaterialiseReport(str(target), format, parsed.text,
                                list(selection["sequence_id"]), steps, record, computed=computed)
-    partial = target.with_name(f"{target.name}.partial-{uuid.uuid4().hex[:12]}")
-    try:
+    with staged_out(target, overwrite=overwrite) as partial:
         if format == "store":
             _write_store(parent, parsed, selection, items, derived_rows, record, partial,
                          report, progress)
         else:
             _write_files(parent, parsed, selection, items, record, partial, format, report,
                          progress)
-        mark(partial)
-        _publish(partial, target)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
     report.bytes_written = _folder_bytes(target)
     report.seconds = time.perf_counter() - started
     return report
-
-
-def _publish(partial: Path, target: Path) -> None:
-    """Rename the finished folder into place (replacing an old one last)."""
-    if not target.exists():
-        os.rename(partial, target)
-        return
-    old = target.with_name(f"{target.name}.old-{uuid.uuid4().hex[:12]}")
-    os.rename(target, old)
-    try:
-        os.rename(partial, target)
-    except BaseException:
-        os.rename(old, target)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _folder_bytes(path: Path) -> int:

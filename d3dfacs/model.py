@@ -33,6 +33,7 @@ import pandas as pd
 from . import __version__
 from .errors import ParameterError, SchemaError, StoreError
 from .facs import as_combo
+from .outdir import staged_files
 from .pca import PCAResult, streaming_pca
 
 __all__ = ["LinearModel", "MorphableModel", "AUBasis", "build_model", "save_model",
@@ -913,10 +914,18 @@ def checkerboard(shape: tuple[int, int] = (512, 512), squares: int = 16) -> np.n
     return np.repeat(board[:, :, None], 3, axis=2)
 
 
+def textured_obj_paths(out_path: "str | os.PathLike") -> dict[str, str]:
+    """The ``obj``, ``mtl`` and ``png`` paths :func:`export_textured_obj` writes."""
+    out_path = os.fspath(out_path)
+    stem, _ = os.path.splitext(out_path)
+    return {"obj": out_path, "mtl": stem + ".mtl", "png": stem + ".png"}
+
+
 def export_textured_obj(mesh: np.ndarray, faces: np.ndarray, uv: np.ndarray,
                         out_path: str | os.PathLike, texture="checkerboard", *,
                         faces_uv: np.ndarray | None = None, squares: int = 16,
-                        texture_shape: tuple[int, int] = (512, 512)) -> dict[str, str]:
+                        texture_shape: tuple[int, int] = (512, 512),
+                        overwrite: bool = False) -> dict[str, str]:
     """Write a mesh as OBJ + MTL + PNG texture (the paper's Figure 5).
 
     Parameters
@@ -933,19 +942,28 @@ def export_textured_obj(mesh: np.ndarray, faces: np.ndarray, uv: np.ndarray,
         Texture-coordinate faces where they differ from ``faces`` (seams).
     squares, texture_shape
         Checkerboard squares per side and image size.
+    overwrite : bool
+        Replace existing files of these three names; without it they are an
+        error. The three are written all-or-nothing
+        (:func:`d3dfacs.outdir.staged_files`): a failure replaces none, and
+        no other file beside them is touched.
 
     Returns
     -------
     dict
         Paths written: ``obj``, ``mtl``, ``png``.
+
+    Raises
+    ------
+    OutFolderError
+        The folder is missing, or a file exists and not ``overwrite``.
     """
     import cv2
 
     from .io.obj import write_obj
 
-    out_path = os.fspath(out_path)
-    stem, _ = os.path.splitext(out_path)
-    base = os.path.basename(stem)
+    paths = textured_obj_paths(out_path)
+    base = os.path.splitext(os.path.basename(paths["obj"]))[0]
     if isinstance(texture, str):
         if texture != "checkerboard":
             raise ParameterError(f"texture must be 'checkerboard' or an image, got {texture!r}")
@@ -955,17 +973,16 @@ def export_textured_obj(mesh: np.ndarray, faces: np.ndarray, uv: np.ndarray,
         if image.ndim != 3 or image.shape[2] != 3:
             raise ParameterError(f"texture image must be (rows, cols, 3), got {image.shape}")
         image = np.clip(image, 0, 255).astype(np.uint8)
-    paths = {"obj": out_path, "mtl": stem + ".mtl", "png": stem + ".png"}
-    if not cv2.imwrite(paths["png"], image[:, :, ::-1]):
-        raise ParameterError(f"{paths['png']}: OpenCV could not write the texture")
-    with open(paths["mtl"], "w") as f:
-        f.write(f"newmtl {base}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
-                f"map_Kd {base}.png\n")
-    # write_obj has no usemtl option yet; OBJ readers (trimesh among them)
-    # only bind a material to faces after a usemtl line, so it rides on the
-    # mtllib statement's line.
-    write_obj(out_path, mesh, uv, faces, faces_uv, header="d3dfacs morphable model export",
-              mtllib=f"{base}.mtl\nusemtl {base}")
+    with staged_files(list(paths.values()), overwrite=overwrite) as (obj, mtl, png):
+        if not cv2.imwrite(str(png), image[:, :, ::-1]):
+            raise ParameterError(f"{paths['png']}: OpenCV could not write the texture")
+        mtl.write_text(f"newmtl {base}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
+                       f"map_Kd {base}.png\n")
+        # write_obj has no usemtl option yet; OBJ readers (trimesh among them)
+        # only bind a material to faces after a usemtl line, so it rides on the
+        # mtllib statement's line.
+        write_obj(obj, mesh, uv, faces, faces_uv, header="d3dfacs morphable model export",
+                  mtllib=f"{base}.mtl\nusemtl {base}")
     return paths
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import ParameterError
+from .outdir import check_files, check_out, staged_out
 from .names import DONE, model_step, procrustes_step
 from .model import resynthesis_report, resynthesise
 
@@ -24,9 +25,13 @@ def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.nd
 
 
 def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
-                          n_components: int | None = None, fmt: str = "obj"
-                          ) -> tuple[list[Path], pd.DataFrame]:
+                          n_components: int | None = None, fmt: str = "obj",
+                          overwrite: bool = False) -> tuple[list[Path], pd.DataFrame]:
     """Write a sequence re-synthesised from its parameters (eq. 3).
+
+    ``out_dir`` is written all-or-nothing (:func:`d3dfacs.outdir.staged_out`):
+    new, empty or, with ``overwrite``, an earlier d3dfacs output, replaced
+    only once every mesh is written; a failure leaves it as it was.
 
     Returns
     -------
@@ -34,7 +39,14 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
         The report (see :func:`d3dfacs.model.resynthesis_report`) compares
         the re-synthesis with the sequence's aligned registered meshes: error
         in mm and storage ratio against the number of components.
+
+    Raises
+    ------
+    OutFolderError
+        ``out_dir`` holds files d3dfacs did not write, or is an earlier
+        output and not ``overwrite`` (raised before any work).
     """
+    target = check_out(out_dir, overwrite=overwrite)
     from .io.obj import write_obj
     from .io.ply import write_ply
     from .transforms.build_model import open_model
@@ -45,28 +57,26 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
         model = full_model.truncate(n_components)
         b_t = b_t[:, :n_components]
     meshes = resynthesise(model, b_t)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     frames = store.table("frames")
     frames = frames[frames["sequence_id"] == sequence_id].sort_values("frame_index")["frame"]
     stem = sequence_id.split("/", 1)[1]
-    written = []
-    for frame, mesh in zip(frames, meshes):
-        path = out / f"{stem}_{int(frame):03d}.{fmt}"
-        if fmt == "obj":
-            write_obj(path, mesh, model.uv_grid, model.faces)
-        else:
-            write_ply(path, mesh, model.faces)
-        written.append(path)
     derived = store.table("derived")
     row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)
                   & (derived["status"] == DONE)]
     aligned = store.open_array(f"{row.iloc[0]['array_path']}/vertices_mm")[...]
-    return written, resynthesis_report(full_model, aligned)
+    report = resynthesis_report(full_model, aligned)
+    names = [f"{stem}_{int(frame):03d}.{fmt}" for frame in frames]
+    with staged_out(target, overwrite=overwrite) as work:
+        for name, mesh in zip(names, meshes):
+            if fmt == "obj":
+                write_obj(work / name, mesh, model.uv_grid, model.faces)
+            else:
+                write_ply(work / name, mesh, model.faces)
+    return [target / name for name in names[:len(meshes)]], report
 
 
 def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float = 1.0,
-                   texture: str = "model") -> tuple[dict, bool]:
+                   texture: str = "model", overwrite: bool = False) -> tuple[dict, bool]:
     """Write a face showing ``facs`` as OBJ + MTL + PNG (the CLI's ``synthesise``).
 
     Parameters
@@ -82,6 +92,10 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
     texture : {"model", "checkerboard"}
         The PNG: the texture model's mean UV image (eq. 3's ``I_mean``), or
         a checkerboard showing the surface's stretch.
+    overwrite : bool
+        Replace existing files of the three names; otherwise they are an
+        error, raised before any work. Written all-or-nothing; no other file
+        beside them is touched.
 
     Returns
     -------
@@ -90,13 +104,14 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
         is False when ``texture="model"`` fell back to the checkerboard (the
         model has no UV texture model).
     """
-    from .model import export_textured_obj, model_texture_image
+    from .model import export_textured_obj, model_texture_image, textured_obj_paths
     from .transforms.build_model import open_model
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
+    check_files(textured_obj_paths(out_path), overwrite=overwrite)
     model = open_model(store, model_name)
     mesh = model.synthesise(facs, intensity=intensity)
     image = model_texture_image(model) if texture == "model" else None
     paths = export_textured_obj(mesh, model.faces, model.uv_grid, out_path,
-                                "checkerboard" if image is None else image)
+                                "checkerboard" if image is None else image, overwrite=overwrite)
     return paths, image is not None or texture != "model"

@@ -8,11 +8,21 @@ files is never replaced, nor are its files deleted.
 Paths built from catalogue values (subject and folder names) go through
 :func:`confined`: a tampered catalogue naming ``../../x`` or ``/etc`` is an
 error, never a file outside the output root.
+
+Every command writes all-or-nothing through :func:`staged_out` (a folder)
+or :func:`staged_files` (a few files beside each other, ``synthesise``'s
+OBJ + MTL + PNG): the output is built in a temporary sibling and renamed
+into place only when complete, so a failed command leaves its target
+exactly as it was and no temporary sibling behind.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import uuid
 from pathlib import Path
+from typing import Iterator, Sequence
 
 from .errors import ParameterError, StoreError
 
@@ -21,6 +31,8 @@ MARKER = ".d3dfacs-output"
 
 class OutFolderError(ParameterError, StoreError):
     """An ``--out`` folder d3dfacs may not write to."""
+
+
 MARKER_TEXT = "This folder was written by d3dfacs; d3dfacs may replace it.\n"
 
 
@@ -72,6 +84,114 @@ def mark(path: "str | os.PathLike") -> None:
     """Write the marker into a folder d3dfacs is writing."""
     Path(path).mkdir(parents=True, exist_ok=True)
     (Path(path) / MARKER).write_text(MARKER_TEXT)
+
+
+def _sibling(path: Path, kind: str) -> Path:
+    """``NAME.<kind>-<12 hex>`` beside ``path``: the same file system, so
+    renames are atomic, and a name that says what it is if a crash leaves it."""
+    return path.with_name(f"{path.name}.{kind}-{uuid.uuid4().hex[:12]}")
+
+
+def _swap(partial: Path, target: Path) -> None:
+    """Rename the finished folder into place; an old one is moved aside first
+    and deleted only once the new one is in (put back if that rename fails)."""
+    if not target.exists():
+        os.rename(partial, target)
+        return
+    old = _sibling(target, "old")
+    os.rename(target, old)
+    try:
+        os.rename(partial, target)
+    except BaseException:
+        os.rename(old, target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def staged_out(path: "str | os.PathLike", *, overwrite: bool = False,
+               option: str = "--out") -> Iterator[Path]:
+    """Write a folder all-or-nothing: yield an empty temporary sibling to fill.
+
+    On a clean exit the sibling gets the marker and replaces ``path``; on
+    any exception (Ctrl-C included) it is deleted and ``path`` is left
+    exactly as it was. ``path`` is checked (:func:`check_out`) on entry and
+    again just before the swap, so files that appeared meanwhile are not
+    deleted either.
+
+    Raises
+    ------
+    OutFolderError
+        See :func:`check_out`.
+    """
+    target = check_out(path, overwrite=overwrite, option=option)
+    partial = _sibling(target, "partial")
+    partial.mkdir()
+    try:
+        yield partial
+        mark(partial)
+        check_out(target, overwrite=overwrite, option=option)
+        _swap(partial, target)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+
+
+def check_files(paths: "Sequence[str | os.PathLike]", *, overwrite: bool = False,
+                option: str = "--out") -> list[Path]:
+    """The absolute ``paths`` if d3dfacs may write them, else raise.
+
+    For outputs that are files beside the user's own (an OBJ and its
+    sidecars): none may be a folder, their folder must exist, and without
+    ``overwrite`` none may exist.
+
+    Raises
+    ------
+    OutFolderError
+    """
+    paths = [Path(os.fspath(p)).absolute() for p in paths]
+    for path in paths:
+        if not path.parent.is_dir():
+            raise OutFolderError(f"{option} {path}: its folder {path.parent} does not exist")
+        if path.is_dir():
+            raise OutFolderError(f"{option} {path}: is a folder, not a file")
+        if path.exists() and not overwrite:
+            raise OutFolderError(f"{option} {path}: already exists; pass --overwrite to "
+                                 "replace it")
+    return paths
+
+
+@contextlib.contextmanager
+def staged_files(paths: "Sequence[str | os.PathLike]", *, overwrite: bool = False,
+                 option: str = "--out") -> Iterator[list[Path]]:
+    """Write files all-or-nothing: yield temporary paths to write instead.
+
+    The temporary files keep the paths' names (so an OBJ's ``mtllib`` and
+    an MTL's ``map_Kd`` hold) in a sibling folder of the first path; on a
+    clean exit each is renamed onto its path (no other file there is
+    touched), on any exception they are deleted and nothing is replaced.
+    The paths must share one folder and have distinct names.
+
+    Raises
+    ------
+    OutFolderError
+        See :func:`check_files`.
+    """
+    targets = check_files(paths, overwrite=overwrite, option=option)
+    if len({t.parent for t in targets}) != 1 or len({t.name for t in targets}) != len(targets):
+        raise OutFolderError(f"{option} {targets[0]}: its files "
+                             f"({', '.join(t.name for t in targets)}) must be distinct names "
+                             "in one folder")
+    folder = _sibling(targets[0], "partial")
+    folder.mkdir()
+    try:
+        staged = [folder / t.name for t in targets]  # same names: sidecar references hold
+        yield staged
+        check_files(targets, overwrite=overwrite, option=option)
+        for temporary, target in zip(staged, targets):
+            os.replace(temporary, target)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def confined(root: "str | os.PathLike", *parts, what: str = "catalogue value") -> str:

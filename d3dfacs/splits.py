@@ -42,7 +42,7 @@ from .errors import InputError, ParameterError, SchemaError, StoreError
 from .facs import vocabulary
 from .features import FeatureSource, parse_feature_source
 from .materialise import sha256_file
-from .outdir import check_out, mark
+from .outdir import check_out, staged_out
 
 FORMAT = "d3dfacs-splits"
 FORMAT_VERSION = 1
@@ -726,7 +726,7 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
                 aus=None, min_count: int = DEFAULT_MIN_COUNT, include_ad: bool = False,
                 include_eye_head: bool = False, frames: "str | FrameRule" = "peak",
                 features: "str | FeatureSource | None" = None, seed: int = 0,
-                progress: bool = False) -> SplitResult:
+                overwrite: bool = False, progress: bool = False) -> SplitResult:
     """Make (and optionally write) subject-exclusive AU-recognition splits.
 
     Parameters
@@ -738,8 +738,9 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
     fixed : path or dict, optional
         A ``subject,fold`` CSV (or a dict); makes the protocol ``fixed``.
     out : path, optional
-        Folder to write (created; existing files of the same names are
-        overwritten).
+        Folder to write, all-or-nothing: new, empty, or (with ``overwrite``)
+        an earlier d3dfacs output, replaced only once the new one is
+        complete; a failure leaves it as it was.
     aus : str or sequence of int, optional
         Label codes (``"1,2,4,12"``); default: codes in >= ``min_count``
         sequences.
@@ -753,6 +754,8 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
         ``textures`` or ``groundtruth-landmarks``.
     seed : int
         Seeds the holdout's subject order.
+    overwrite : bool
+        Replace an earlier d3dfacs output at ``out``.
 
     Returns
     -------
@@ -765,6 +768,8 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
         :func:`check_learnable`) or a bad argument.
     """
     from .store import Store
+    if out is not None:
+        check_out(out, overwrite=overwrite)  # before the work, not after it
     if isinstance(store, (str, os.PathLike)):
         store = Store.open(store)
     if fixed is not None:
@@ -796,28 +801,49 @@ def make_splits(store, protocol: "str | Protocol" = "loso", *, fixed=None, out=N
     result = SplitResult(splits, labels, codes, folds, au_counts.astype(np.int64),
                          store_fingerprint(store), command, skipped=skipped)
     if out is not None:
-        write_splits(result, out, store, protocol, rule, source, progress=progress)
+        write_splits(result, out, store, protocol, rule, source, overwrite=overwrite,
+                     progress=progress)
     return result
 
 
 def write_splits(result: SplitResult, out, store, protocol: Protocol, rule: FrameRule,
-                 source: FeatureSource | None, *, progress: bool = False) -> None:
-    """Write a :class:`SplitResult` to ``out`` and check it (see module docstring)."""
-    out = check_out(out)
-    mark(out)
-    # Files of an earlier run here (and a baseline trained on it) would mislead.
-    for stale in FILES + ("README.md", "baseline.csv", "baseline_folds.csv", "baseline_f1.png"):
-        (out / stale).unlink(missing_ok=True)
+                 source: FeatureSource | None, *, overwrite: bool = False,
+                 progress: bool = False) -> None:
+    """Write a :class:`SplitResult` to ``out`` and check it (see module docstring).
+
+    All-or-nothing (:func:`d3dfacs.outdir.staged_out`): the folder is built
+    and checked beside ``out`` and only then replaces it, so a failure (a
+    bad feature source, a full disk) leaves ``out`` as it was. An earlier
+    splits folder is replaced only with ``overwrite``, and with it the
+    baseline files trained on it.
+
+    Raises
+    ------
+    OutFolderError
+        ``out`` holds files d3dfacs did not write, or is an earlier output
+        and not ``overwrite``.
+    """
+    target = check_out(out, overwrite=overwrite)
+    with staged_out(target, overwrite=overwrite) as work:
+        files = _write_folder(result, work, target, store, protocol, rule, source, progress)
+        check_splits(work)
+    result.out, result.files = target, files
+
+
+def _write_folder(result: SplitResult, work: Path, target: Path, store, protocol: Protocol,
+                  rule: FrameRule, source: FeatureSource | None, progress: bool) -> dict:
+    """Write the files into ``work``, recording paths as seen from ``target``;
+    returns file name -> SHA-256."""
     _write_parquet(_arrow(result.splits, {"subject": pa.string(), "fold": pa.int16(),
-                                          "split": pa.string()}), out / "splits.parquet")
-    _write_parquet(_arrow(result.labels, _label_types(result.labels)), out / "labels.parquet",
+                                          "split": pa.string()}), work / "splits.parquet")
+    _write_parquet(_arrow(result.labels, _label_types(result.labels)), work / "labels.parquet",
                    row_group_size=LABEL_ROW_GROUP)
     feature_info = None
     if source is not None:
-        feature_info = _write_features(store, source, result.labels, out, progress)
+        feature_info = _write_features(store, source, result.labels, work, progress)
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "command": result.command,
-        **_store_urls(store, out), "store_fingerprint": result.fingerprint,
+        **_store_urls(store, target), "store_fingerprint": result.fingerprint,
         "catalog_version": store.catalog_version, "protocol": str(protocol),
         "frames": str(rule), "codes": list(result.codes),
         "label_columns": [f"au_{c}" for c in result.codes],
@@ -825,12 +851,11 @@ def write_splits(result: SplitResult, out, store, protocol: Protocol, rule: Fram
         "folds": list(result.folds), "n_rows": int(len(result.labels)),
         "features": feature_info, "skipped_sequences": list(result.skipped),
     }
-    (out / "splits.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    files = {name: sha256_file(out / name) for name in FILES if (out / name).exists()}
-    (out / "README.md").write_text(_readme(result, protocol, rule, source, store, files))
-    files["README.md"] = sha256_file(out / "README.md")
-    result.out, result.files = out, files
-    check_splits(out)
+    (work / "splits.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    files = {name: sha256_file(work / name) for name in FILES if (work / name).exists()}
+    (work / "README.md").write_text(_readme(result, protocol, rule, source, store, files))
+    files["README.md"] = sha256_file(work / "README.md")
+    return files
 
 
 def _write_features(store, source: FeatureSource, labels: pd.DataFrame, out: Path,

@@ -12,6 +12,14 @@ def add_store_arguments(parser) -> None:
                              "endpoint_url=http://127.0.0.1:9000)")
 
 
+def add_overwrite_argument(parser, what: str = "--out") -> None:
+    """``--overwrite``, spelled and explained the same by every command that
+    writes (the rule itself is :func:`d3dfacs.outdir.check_out`'s)."""
+    parser.add_argument("--overwrite", action="store_true",
+                        help=f"replace an earlier d3dfacs output at {what}, only once the new "
+                             "one is complete (files d3dfacs did not write are never replaced)")
+
+
 def parse_key_values(items: list[str], what: str) -> dict[str, str]:
     """``["a=1", "b=x"]`` -> ``{"a": "1", "b": "x"}``, with a clear error."""
     out = {}

@@ -1,6 +1,8 @@
 """``d3dfacs baseline``: per-AU logistic regression on a splits folder."""
 from __future__ import annotations
 
+from ._common import add_overwrite_argument
+
 NAME = "baseline"
 ORDER = 61
 HELP = ("Train one logistic regression per AU on each fold of a 'd3dfacs splits' folder and "
@@ -21,12 +23,14 @@ def configure(parser) -> None:
                         help="training-fold PCA size: cv (chosen by subject-disjoint inner "
                              "cross-validation on the training folds, default), all (no PCA) "
                              "or an integer")
+    add_overwrite_argument(parser, "DIR (its baseline files)")
 
 
 def run(args) -> int:
     from ..baseline import format_table, run_baseline
     summary = run_baseline(args.directory, folds=args.fold, C=args.C, max_iter=args.max_iter,
-                           components=args.components, progress=not args.quiet)
+                           components=args.components, overwrite=args.overwrite,
+                           progress=not args.quiet)
     print(format_table(summary))
     print(f"wrote {args.directory}/baseline.csv, baseline_folds.csv, baseline_f1.png")
     return 0

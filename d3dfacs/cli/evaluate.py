@@ -1,7 +1,7 @@
 """``d3dfacs evaluate``: the paper's experiments, quantitatively, as a report."""
 from __future__ import annotations
 
-from ._common import add_store_arguments, open_store
+from ._common import add_overwrite_argument, add_store_arguments, open_store
 
 NAME = "evaluate"
 ORDER = 45
@@ -20,7 +20,9 @@ EXAMPLES = """
 def configure(parser) -> None:
     add_store_arguments(parser)
     parser.add_argument("--out", required=True, metavar="REPORT_DIR",
-                        help="report folder (report.md, CSV, Parquet, PNG)")
+                        help="report folder (report.md, CSV, Parquet, PNG); new or empty, "
+                             "written all-or-nothing")
+    add_overwrite_argument(parser)
     # None: evaluate() takes every method of evaluation.sources.METHODS (not imported
     # here, so building the parser stays fast).
     parser.add_argument("--methods", default=None,
@@ -55,7 +57,8 @@ def run(args) -> int:
                    compute=args.compute, frame_step=args.frame_step,
                    figure4_sequences=args.figure4, n_samples=args.samples,
                    executor="serial" if args.workers <= 1 else "process",
-                   workers=max(1, args.workers), progress=not args.quiet)
+                   workers=max(1, args.workers), overwrite=args.overwrite,
+                   progress=not args.quiet)
     if args.seed_store:
         return _run_seeds(args, store, options)
     result = evaluate(store, out=args.out, **options)

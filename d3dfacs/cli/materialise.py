@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from ..names import STEP2_METHODS
 
-from ._common import add_store_arguments, open_store
+from ._common import add_overwrite_argument, add_store_arguments, open_store
 
 NAME = "materialise"
 ORDER = 45
@@ -38,8 +38,7 @@ def configure(parser) -> None:
                              "mesh file per frame (raw and meshes:* stages)")
     parser.add_argument("--compute", action="store_true",
                         help="run the transforms the stage needs that have not run")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace OUT (after the new one is complete)")
+    add_overwrite_argument(parser, "OUT")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--workers", type=int, default=2,
                        help="with --compute: local worker processes (default 2)")

@@ -1,7 +1,7 @@
 """``d3dfacs splits``: subject-exclusive AU-recognition splits, labels and features."""
 from __future__ import annotations
 
-from ._common import add_store_arguments, open_store
+from ._common import add_overwrite_argument, add_store_arguments, open_store
 
 NAME = "splits"
 ORDER = 60
@@ -24,7 +24,9 @@ def configure(parser) -> None:
                        help="loso (default), kfold:K or holdout:FRACTION")
     group.add_argument("--fixed", metavar="FILE",
                        help="your own folds: a CSV with columns subject,fold (-1 = always train)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="folder to write")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="folder to write (new or empty; written all-or-nothing)")
+    add_overwrite_argument(parser)
     labels = parser.add_mutually_exclusive_group()
     labels.add_argument("--aus", metavar="LIST", help="label codes, e.g. 1,2,4,12")
     labels.add_argument("--min-count", type=int, default=None, metavar="N",
@@ -49,7 +51,7 @@ def run(args) -> int:
         min_count=DEFAULT_MIN_COUNT if args.min_count is None else args.min_count,
         include_ad=args.include_ad, include_eye_head=args.include_eye_head,
         frames=args.frames, features=args.features, seed=args.seed,
-        progress=not args.quiet)
+        overwrite=args.overwrite, progress=not args.quiet)
     tested = result.splits[result.splits["split"] == "test"]
     print(f"{len(result.labels)} rows, {len(result.codes)} labels "
           f"({', '.join(f'AU{c}' for c in result.codes)}), {len(result.folds)} folds "

@@ -1,7 +1,7 @@
 """``d3dfacs synthesise``: a face showing an AU combination, from the model."""
 from __future__ import annotations
 
-from ._common import add_store_arguments, open_store
+from ._common import add_overwrite_argument, add_store_arguments, open_store
 
 NAME = "synthesise"
 ORDER = 52
@@ -20,7 +20,10 @@ def configure(parser) -> None:
     parser.add_argument("facs", help="FACS combination, e.g. 12+25")
     parser.add_argument("--intensity", type=float, default=1.0,
                         help="scale of every AU's learnt displacement (1 = as at the peaks)")
-    parser.add_argument("--out", required=True, help="the .obj to write (MTL and PNG beside it)")
+    parser.add_argument("--out", required=True,
+                        help="the .obj to write (MTL and PNG beside it, same name; its folder "
+                             "must exist; all three or none are written)")
+    add_overwrite_argument(parser, "--out (the .obj, .mtl and .png)")
     parser.add_argument("--texture", choices=("model", "checkerboard"), default="model",
                         help="the PNG: the texture model's mean UV image (default; a model "
                              "without a UV texture model falls back to the checkerboard) or a "
@@ -30,7 +33,8 @@ def configure(parser) -> None:
 def run(args) -> int:
     from ..model_api import synthesise_obj
     paths, textured = synthesise_obj(open_store(args), args.model, args.facs, args.out,
-                                     intensity=args.intensity, texture=args.texture)
+                                     intensity=args.intensity, texture=args.texture,
+                                     overwrite=args.overwrite)
     print("wrote " + ", ".join(paths.values())
           + ("" if textured else " (the model has no UV texture model: checkerboard)"))
     return 0

@@ -1,6 +1,7 @@
 """``evaluate``: every measure, table and figure of the report, in one call."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -14,6 +15,7 @@ import pandas as pd
 
 from ..catalogue import peak_position
 from ..errors import ParameterError
+from ..outdir import check_out, staged_out
 from ..model import checkerboard
 from ..registration.warp import resample
 from ..transforms.base import AGGREGATE_ID
@@ -74,6 +76,12 @@ class EvaluationResult:
     @property
     def headline(self) -> pd.DataFrame:
         return self.tables["headline"]
+
+    def moved_to(self, out: Path) -> "EvaluationResult":
+        """This result with its paths in ``out``: the report is written in a
+        temporary folder (:func:`d3dfacs.outdir.staged_out`) renamed there."""
+        return dataclasses.replace(self, out=out, report_path=out / self.report_path.name,
+                                   figures={k: out / p.name for k, p in self.figures.items()})
 
 
 def _open(store, writable: bool):
@@ -220,7 +228,7 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
              compute: bool = False, frame_step: int = 1, figure4_sequences: int = 4,
              max_components: int = 64, n_samples: int = 100, max_vertices: int = 20000,
              seed: int = 0, executor: str = "serial", workers: int = 2,
-             progress: bool = False) -> EvaluationResult:
+             overwrite: bool = False, progress: bool = False) -> EvaluationResult:
     """Reproduce the paper's Section 5 quantitatively, and measure dense error.
 
     Parameters
@@ -233,8 +241,10 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
     where : str, dict or DataFrame, optional
         Sequence selection (as ``d3dfacs.transforms.run``'s).
     out : path-like
-        Report folder (created): ``report.md``, ``*.csv``, ``*.parquet``,
-        ``*.png``.
+        Report folder: ``report.md``, ``*.csv``, ``*.parquet``, ``*.png``.
+        Written all-or-nothing (:func:`d3dfacs.outdir.staged_out`): new,
+        empty or, with ``overwrite``, an earlier report, replaced only once
+        the new one is complete; a failure leaves it as it was.
     model : str, optional
         Evaluate this model (``build_model`` name). Default: the model named
         ``default`` if built, else the first built, else none.
@@ -250,11 +260,33 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
         evaluated (evenly subsampled above this), random seed.
     executor, workers, progress
         For ``compute``: how ``d3dfacs.transforms.run`` runs.
+    overwrite : bool
+        Replace an earlier d3dfacs output at ``out``.
 
     Returns
     -------
     EvaluationResult
+
+    Raises
+    ------
+    OutFolderError
+        ``out`` holds files d3dfacs did not write, or is an earlier output
+        and not ``overwrite`` (raised before any work).
     """
+    target = check_out(out, overwrite=overwrite)
+    with staged_out(target, overwrite=overwrite) as work:
+        result = _evaluate(store, methods, where, work, model=model, compute=compute,
+                           frame_step=frame_step, figure4_sequences=figure4_sequences,
+                           max_components=max_components, n_samples=n_samples,
+                           max_vertices=max_vertices, seed=seed, executor=executor,
+                           workers=workers, progress=progress)
+    return result.moved_to(target)
+
+
+def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
+              figure4_sequences, max_components, n_samples, max_vertices, seed, executor,
+              workers, progress) -> EvaluationResult:
+    """:func:`evaluate`'s work, writing into the existing folder ``out``."""
     timings = {}
     started = time.perf_counter()
     methods = check_methods(methods)
@@ -263,8 +295,6 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
     store = _open(store, compute)
     if compute and store.mode != "r+":
         raise ParameterError("evaluate(compute=True) needs a store opened with mode='r+'")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     selected = select_sequences(store, where)
     if selected.empty:
         raise ParameterError(f"{store.url}: the selection {where!r} holds no sequences")
@@ -446,7 +476,8 @@ def evaluate_seeds(stores: Sequence, out="evaluation", **kwargs) -> SeedsResult:
         ``report.md`` and the statistics tables here; each seed's full report
         in ``seed_<k>/``.
     **kwargs
-        Passed to :func:`evaluate`.
+        Passed to :func:`evaluate`; ``overwrite`` as there (the whole folder
+        is written all-or-nothing).
 
     Returns
     -------
@@ -456,16 +487,16 @@ def evaluate_seeds(stores: Sequence, out="evaluation", **kwargs) -> SeedsResult:
     if len(stores) < 2:
         raise ParameterError(f"evaluate_seeds needs at least 2 stores (corpus seeds), "
                              f"got {len(stores)}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = {k: evaluate(store, out=out / f"seed_{k}", **kwargs)
-               for k, store in enumerate(stores)}
-    tables = seed_tables(results)
-    files = []
-    for name, table in tables.items():
-        files += [os.path.basename(p) for p in write_table(table, out, name).values()]
-    text = render_seeds_report(tables, stores=[str(getattr(s, "url", s)) for s in stores],
-                               reference=paper_table2(), files=files)
-    report_path = out / "report.md"
-    report_path.write_text(text)
-    return SeedsResult(out, report_path, results, tables)
+    overwrite = kwargs.pop("overwrite", False)
+    target = check_out(out, overwrite=overwrite)
+    with staged_out(target, overwrite=overwrite) as work:
+        results = {k: evaluate(store, out=work / f"seed_{k}", **kwargs).moved_to(
+                       target / f"seed_{k}") for k, store in enumerate(stores)}
+        tables = seed_tables(results)
+        files = []
+        for name, table in tables.items():
+            files += [os.path.basename(p) for p in write_table(table, work, name).values()]
+        text = render_seeds_report(tables, stores=[str(getattr(s, "url", s)) for s in stores],
+                                   reference=paper_table2(), files=files)
+        (work / "report.md").write_text(text)
+    return SeedsResult(target, target / "report.md", results, tables)

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ParameterError
+from ..outdir import check_out, staged_out
 from ..facs import parse_facs
 from ..io.landmarks import write_pts
 from .actions import INTENSITY_WEIGHT, check_codes
@@ -251,13 +252,17 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
                     n_frames: int | None = None, n_vertices: int | None = None,
                     resolution: tuple[int, int] | None = None, progress: bool = True,
                     with_groundtruth: bool = True, format: str = "obj",
-                    workers: int | None = 1, difficulty: "str | Difficulty" = "easy") -> CorpusManifest:
+                    workers: int | None = 1, difficulty: "str | Difficulty" = "easy",
+                    overwrite: bool = False) -> CorpusManifest:
     """Write a synthetic D3DFACS-format corpus.
 
     Parameters
     ----------
     out_dir : path-like
-        Created if missing. Existing files of the same names are overwritten.
+        The corpus root (its parent folders are created): new, empty or,
+        with ``overwrite``, an earlier d3dfacs output (a corpus this
+        function wrote), replaced only once the new corpus is complete. Written all-or-nothing
+        (:func:`d3dfacs.outdir.staged_out`): a failure leaves it as it was.
     preset : str or Preset
         ``"tiny"``, ``"small"``, ``"table2"`` or ``"paper"`` (see
         :data:`d3dfacs.synth.PRESETS`).
@@ -292,6 +297,8 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
         (:mod:`d3dfacs.synth.difficulty`, ``schemas/raw_corpus.md``):
         ``easy`` (default) is the fast corpus of the unit tests, ``paper``
         is calibrated to the real captures, ``hard`` exaggerates them.
+    overwrite : bool
+        Replace an earlier corpus at ``out_dir``.
 
     Returns
     -------
@@ -306,14 +313,36 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
     plan = _resolve_plan(spec, seed, subjects, sequences)
     res = tuple(int(v) for v in (resolution or spec.resolution))
     n_vert = int(n_vertices or spec.n_vertices)
-    root = Path(out_dir)
-    root.mkdir(parents=True, exist_ok=True)
+    # A corpus root's parents are made, as before (run_demo and the benchmarks
+    # pass OUT/seed0/raw); the root itself is written all-or-nothing.
+    Path(out_dir).absolute().parent.mkdir(parents=True, exist_ok=True)
+    root = check_out(out_dir, overwrite=overwrite, option="synth OUT")
     jobs = [(s, f) + plan_for(seed, s, f, c, spec, n_frames, level) for s, f, c in plan]
-    total = sum(len(p.frames) for _, _, _, p, _ in jobs)
+    overrides = dict(subjects=subjects if subjects is None or isinstance(
+                         subjects, (int, np.integer)) else list(subjects),
+                     sequences=sequences if sequences is None or isinstance(
+                         sequences, (int, np.integer)) else list(sequences),
+                     n_frames=n_frames, n_vertices=n_vertices,
+                     resolution=None if resolution is None else list(res))
+    with staged_out(root, overwrite=overwrite, option="synth OUT") as work:
+        tasks = [(str(work), seed, s, f, plan_s, laterality, n_vert, res, with_groundtruth,
+                  format, level) for s, f, _, plan_s, laterality in jobs]
+        table = _write_sequences(jobs, tasks, workers, f"synth {spec.name}", progress)
+        coding = table[["subject", "sequence", "peak_frame", "codes"]].sort_values(
+            ["subject", "sequence"], kind="stable")
+        coding.to_csv(work / "facs_coding.csv", index=False, lineterminator="\n")
+        subject_table(list(dict.fromkeys(table["subject"]))).sort_values("subject").to_csv(
+            work / "subjects.csv", index=False, lineterminator="\n")
+        if with_groundtruth:
+            _write_groundtruth_manifest(work, spec, seed, res, n_vert, format, level, overrides)
+    return CorpusManifest(root, spec.name, seed, format, res, table)
+
+
+def _write_sequences(jobs, tasks, workers, label: str, progress: bool) -> pd.DataFrame:
+    """Write every sequence (:func:`_run_sequences`); one summary row each."""
     from tqdm.auto import tqdm
-    bar = tqdm(total=total, desc=f"synth {spec.name}", unit="frame", disable=not progress)
-    tasks = [(str(root), seed, s, f, plan_s, laterality, n_vert, res, with_groundtruth, format,
-              level) for s, f, _, plan_s, laterality in jobs]
+    total = sum(len(p.frames) for _, _, _, p, _ in jobs)
+    bar = tqdm(total=total, desc=label, unit="frame", disable=not progress)
     rows = []
     try:
         for (subject, folder, peak_codes, plan_s, _), mean_v in zip(
@@ -324,21 +353,7 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
                          "mean_vertices": mean_v})
     finally:
         bar.close()
-    table = pd.DataFrame(rows)
-    coding = table[["subject", "sequence", "peak_frame", "codes"]].sort_values(
-        ["subject", "sequence"], kind="stable")
-    coding.to_csv(root / "facs_coding.csv", index=False, lineterminator="\n")
-    subject_table(list(dict.fromkeys(table["subject"]))).sort_values("subject").to_csv(
-        root / "subjects.csv", index=False, lineterminator="\n")
-    if with_groundtruth:
-        _write_groundtruth_manifest(root, spec, seed, res, n_vert, format, level,
-                                    dict(subjects=subjects if subjects is None or isinstance(
-                                        subjects, (int, np.integer)) else list(subjects),
-                                        sequences=sequences if sequences is None or isinstance(
-                                            sequences, (int, np.integer)) else list(sequences),
-                                        n_frames=n_frames, n_vertices=n_vertices,
-                                        resolution=None if resolution is None else list(res)))
-    return CorpusManifest(root, spec.name, seed, format, res, table)
+    return pd.DataFrame(rows)
 
 
 @functools.lru_cache(maxsize=16)
