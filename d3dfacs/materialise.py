@@ -870,7 +870,6 @@ def _write_store(parent, stage: Stage, selection, items, derived_rows, record, p
 
 def _write_files(parent, stage: Stage, selection, items, record, partial: Path, fmt: str,
                  report: MaterialiseReport, progress: bool) -> None:
-    os.makedirs(partial)
     groups = _by_sequence(items)
     frames = parent.table("frames")
     total = 0

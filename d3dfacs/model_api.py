@@ -108,7 +108,7 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
     from .transforms.build_model import open_model
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
-    check_files(textured_obj_paths(out_path), overwrite=overwrite)
+    check_files(list(textured_obj_paths(out_path).values()), overwrite=overwrite)
     model = open_model(store, model_name)
     mesh = model.synthesise(facs, intensity=intensity)
     image = model_texture_image(model) if texture == "model" else None

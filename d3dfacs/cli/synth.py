@@ -1,6 +1,8 @@
 """``d3dfacs synth``: write a synthetic corpus in the D3DFACS layout."""
 from __future__ import annotations
 
+from ._common import add_overwrite_argument
+
 NAME = "synth"
 ORDER = 20
 HELP = "Write a synthetic D3DFACS-format corpus (OBJ+BMP or FLAME PLY) with ground truth."
@@ -24,7 +26,10 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def configure(parser) -> None:
-    parser.add_argument("out", metavar="OUT", help="output directory (created if missing)")
+    parser.add_argument("out", metavar="OUT",
+                        help="corpus root: new or empty (created if missing), written "
+                             "all-or-nothing")
+    add_overwrite_argument(parser, "OUT (a corpus d3dfacs synth wrote)")
     parser.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper", "table2"],
                         help="corpus recipe (default tiny)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -60,7 +65,7 @@ def run(args) -> int:
         sequences=args.max_sequences, n_frames=args.frames, n_vertices=args.vertices,
         resolution=args.resolution, progress=not args.quiet,
         with_groundtruth=not args.no_groundtruth, format=args.format, workers=args.workers,
-        difficulty=args.difficulty)
+        difficulty=args.difficulty, overwrite=args.overwrite)
     print(f"wrote {manifest.root} ({args.preset}, seed {args.seed}, {args.format}, "
           f"difficulty {args.difficulty})")
     print(manifest.summary().to_string(index=False))
