@@ -176,6 +176,34 @@ def test_model_commands_write_tables_figures_and_meshes(pipeline_store, tmp_path
     assert "storage_ratio" in capsys.readouterr().out
 
 
+def test_resynthesise_failing_after_its_first_mesh_leaves_the_folder_as_it_was(
+        pipeline_store, tmp_path, monkeypatch, capsys):
+    """A full disk after the first mesh: the earlier output stays whole and no
+    temporary sibling is left (the fault is injected into the file layer)."""
+    import hashlib
+
+    import d3dfacs.io.obj
+    url, out = pipeline_store.url, tmp_path / "re"
+    sequence_id = pipeline_store.table("sequences")["sequence_id"].iloc[0]
+    argv = ["resynthesise", url, "default", sequence_id, "--out", str(out), "--quiet"]
+    assert main(argv + ["--components", "2"]) == 0
+    digest = lambda: {p.name: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
+                      for p in sorted(out.iterdir())}
+    before = digest()
+    assert main(argv) == 1 and "--overwrite" in capsys.readouterr().err
+    opened = []
+
+    def full_disk(path, *args, **kwargs):
+        opened.append(path)
+        if len(opened) > 1:
+            raise OSError(28, "No space left on device (injected)")
+        return open(path, *args, **kwargs)
+    monkeypatch.setattr(d3dfacs.io.obj, "open", full_disk, raising=False)
+    assert main(argv + ["--overwrite"]) == 4
+    assert len(opened) == 2 and digest() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["re"]
+
+
 def test_lineage_of_a_model_trajectory_stays_with_its_sequence(pipeline_store):
     from d3dfacs.transforms.provenance import lineage
     derived = pipeline_store.table("derived")
