@@ -40,7 +40,7 @@ import pandas as pd
 from d3dfacs.splits.baseline import run_baseline
 from d3dfacs.demo import COMPARISON_FEATURES, DEMO_FEATURES, build_au_model, splits_protocol
 from d3dfacs.evaluation.seeds import mean_ci, paired_p
-from d3dfacs.splits.make import make_splits
+from d3dfacs.splits import make_splits
 from d3dfacs.store import Store
 
 FEATURES = (DEMO_FEATURES, COMPARISON_FEATURES, "model:default@neutral",

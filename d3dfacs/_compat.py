@@ -20,7 +20,6 @@ MOVED = {
     "d3dfacs._cachedir": "d3dfacs.runtime.cachedir",
     "d3dfacs.parallel": "d3dfacs.runtime.parallel",
     "d3dfacs.outdir": "d3dfacs.runtime.outdir",
-    "d3dfacs.precompile": "d3dfacs.runtime.precompile",
     "d3dfacs.catalogue": "d3dfacs.store.schema",
     "d3dfacs.catalogue_view": "d3dfacs.store.current",
     "d3dfacs.query": "d3dfacs.store.query",

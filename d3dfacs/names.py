@@ -74,6 +74,9 @@ def procrustes_step(method: str) -> str:
 
 
 MODEL_PREFIX = "model_"
+#: The ``sequence_id`` of a catalogue row that covers the whole selection
+#: (Procrustes' mean shape, a model), not one sequence.
+AGGREGATE_ID = "*"
 #: The model Step 6 builds by default (``build_model``'s ``name``).
 DEFAULT_MODEL = "default"
 #: The demo's AU-feature model: the same meshes' shape PCA with a fixed

@@ -80,4 +80,5 @@ def pipeline_store(pipeline_corpus, tmp_path_factory):
     for step in ("register_global", "sample_meshes"):      # LK's meshes, to compare
         report = run(store, step, params={"method": "lk"}, workers=2, progress=False)
         assert not report.failed, (step, report.failed)
-    return Store.open(url)
+    from d3dfacs import open_store
+    return open_store(url)  # a StoreReader: the Store and its stages by name

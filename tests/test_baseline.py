@@ -8,7 +8,7 @@ import pytest
 from d3dfacs.splits.baseline import chance_f1, run_baseline, score_fold
 from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError
-from d3dfacs.splits.make import load, make_splits
+from d3dfacs.splits import load, make_splits
 
 COMBOS = ["1+2", "4", "12+25", "26"]
 
@@ -119,7 +119,7 @@ def test_commands(corpus_store, tmp_path, capsys):
 
 
 def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
-    from d3dfacs.splits.make import iter_batches, load_labelled
+    from d3dfacs.splits import iter_batches, load_labelled
     from d3dfacs.store import Store
     make_splits(str(corpus_store), "kfold:3", out=tmp_path, min_count=3, features="textures")
     X_train, train, X_test, test = load_labelled(tmp_path, fold=1)
@@ -168,7 +168,7 @@ def test_baseline_on_model_parameters_beats_chance(model_store, tmp_path, protoc
     make_splits(model_store, protocol, out=tmp_path, min_count=3, frames="apex:2",
                 features="model:default@neutral")
     X_train, _, X_test, _ = load(tmp_path, fold=0)
-    from d3dfacs.transforms.build_model import open_model
+    from d3dfacs.model.api import open_model
     k = open_model(model_store, "default").shape.n_components   # b_X only
     assert X_train.shape[1] == X_test.shape[1] == k and k > 2
     summary = run_baseline(tmp_path).set_index("au")

@@ -19,7 +19,7 @@ import pytest
 from d3dfacs.splits.baseline import (choose_components, fit_fold, principal_projection,
                                      run_baseline, score_fold)
 from d3dfacs.errors import ParameterError
-from d3dfacs.splits.make import load_labelled, make_splits
+from d3dfacs.splits import load_labelled, make_splits
 from d3dfacs.store import Store
 
 from test_splits import build_store

@@ -13,7 +13,8 @@ import sys
 
 import pytest
 
-from d3dfacs.transforms import _registry, available, get_transform
+from d3dfacs.transforms import available, get_transform
+from d3dfacs.transforms.registry import _registry
 
 
 def _python(code: str, cache) -> str:

@@ -13,7 +13,7 @@ from d3dfacs.model.linear import model_texture_image, uv_texture_samples
 from d3dfacs.registration.track import register_to_template
 from d3dfacs.synth.correspondence import REFERENCE, anatomical_params
 from d3dfacs.synth.face import LANDMARK_NAMES, landmark_params, make_subject
-from d3dfacs.transforms.build_model import open_model
+from d3dfacs.model.api import open_model
 from d3dfacs.transforms.views import open_output
 
 

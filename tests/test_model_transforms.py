@@ -11,7 +11,7 @@ from d3dfacs.model.linear import resynthesis_report
 from d3dfacs.geometry.procrustes import rotation_angle_deg
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
-from d3dfacs.transforms.build_model import open_model
+from d3dfacs.model.api import open_model
 from d3dfacs.transforms.views import open_output
 
 #: Documented bound (schemas/pipeline.md): how far the true surface point of

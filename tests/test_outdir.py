@@ -176,7 +176,7 @@ def test_splits_refuse_a_folder_of_user_files(store, tmp_path, capsys):
 
 def test_a_splits_write_failing_after_its_first_file_publishes_nothing(store, tmp_path,
                                                                        monkeypatch):
-    from d3dfacs.splits.make import make_splits
+    from d3dfacs.splits import make_splits
     out = tmp_path / "splits"
     make_splits(store, "loso", out=out, aus=BASIC_AUS, features="groundtruth-landmarks")
     before = digests(out)

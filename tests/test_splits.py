@@ -11,7 +11,7 @@ import pytest
 from d3dfacs.store.schema import au_code_rows, sequence_record
 from d3dfacs.errors import InputError, ParameterError
 from d3dfacs.facs import parse_facs
-from d3dfacs.splits.make import (fold_cost, greedy_folds, iter_batches, load, load_labelled,
+from d3dfacs.splits import (fold_cost, greedy_folds, iter_batches, load, load_labelled,
                                  make_splits, read_meta, round_robin_folds, subject_counts)
 from d3dfacs.store import Store
 

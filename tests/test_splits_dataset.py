@@ -10,7 +10,7 @@ import pytest
 
 import d3dfacs
 from d3dfacs.errors import ParameterError
-from d3dfacs.splits.make import load, make_splits
+from d3dfacs.splits import load, make_splits
 
 
 @pytest.fixture(scope="module")

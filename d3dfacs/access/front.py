@@ -45,6 +45,7 @@ import numpy as np
 from ..errors import ParameterError
 from ..names import DONE, stage_name, step_of
 from ..units import cf_attrs
+from ..store import Store
 
 #: D3DFACS capture rate (Cosker et al. 2011, Section 3: 60 frames per second).
 FRAME_RATE_HZ = 60.0
@@ -54,13 +55,23 @@ _LABELS = {"xyz": ["x", "y", "z"], "xy": ["x", "y"], "rgb": ["r", "g", "b"],
            "st": ["s", "t"]}
 
 
-def open_store(url, *, storage_options: Mapping | None = None, mode: str = "r"):
+class StoreReader(Store):
+    """A :class:`~d3dfacs.store.Store` that also reads its sequences' stages
+    by name, as xarray (:meth:`sequence`). The store itself knows nothing of
+    xarray: the reading side is built on it, not into it."""
+
+    def sequence(self, sequence_id: str) -> "Sequence":
+        """One sequence's stages by name; see :class:`Sequence`."""
+        return Sequence(self, sequence_id)
+
+
+def open_store(url, *, storage_options: Mapping | None = None, mode: str = "r") -> StoreReader:
     """Open a store for reading by name: ``open_store(url).sequence("Joe/12+25")``.
 
-    Same as :meth:`d3dfacs.store.Store.open`.
+    :meth:`d3dfacs.store.Store.open`'s arguments; the result is a
+    :class:`StoreReader`, a ``Store`` with :meth:`StoreReader.sequence`.
     """
-    from ..store import Store
-    return Store.open(url, storage_options=storage_options, mode=mode)
+    return StoreReader.open(url, storage_options=storage_options, mode=mode)
 
 
 class Sequence:
@@ -243,5 +254,5 @@ def _coordinates(dataset, frames: np.ndarray) -> dict:
     return coords
 
 
-__all__ = ["FRAME_RATE_HZ", "Sequence", "open_store", "sequence", "stage_dataset",
+__all__ = ["FRAME_RATE_HZ", "Sequence", "StoreReader", "open_store", "sequence", "stage_dataset",
            "stage_name", "step_of"]

@@ -14,7 +14,7 @@ def add_store_arguments(parser) -> None:
 
 def add_overwrite_argument(parser, what: str = "--out") -> None:
     """``--overwrite``, spelled and explained the same by every command that
-    writes (the rule itself is :func:`d3dfacs.outdir.check_out`'s)."""
+    writes (the rule itself is :func:`d3dfacs.runtime.outdir.check_out`'s)."""
     parser.add_argument("--overwrite", action="store_true",
                         help=f"replace an earlier d3dfacs output at {what}, only once the new "
                              "one is complete (files d3dfacs did not write are never replaced)")

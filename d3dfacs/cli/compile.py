@@ -19,6 +19,6 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from ..runtime.precompile import compile_kernels
+    from ..precompile import compile_kernels
     print(compile_kernels().summary())
     return 0

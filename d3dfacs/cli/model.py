@@ -42,7 +42,7 @@ def variance_table(model):
 def run(args) -> int:
     from ..model.figures import plot_variance_explained, render_modes
     from ..names import MODEL_PREFIX
-    from ..transforms.build_model import open_model
+    from ..model.api import open_model
     store = open_store(args)
     if args.list:
         steps = sorted(s for s in store.table("derived")["step"].unique() if s.startswith(MODEL_PREFIX))

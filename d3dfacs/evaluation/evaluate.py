@@ -21,8 +21,8 @@ from ..registration.warp import resample
 from ..transforms.base import AGGREGATE_ID
 from ..names import (DEFAULT_METHOD, DONE, MODEL_PREFIX, global_step, meshes_step, model_step,
                      procrustes_step)
-from ..transforms.build_model import open_model
-from ..transforms.register_global import default_template
+from ..model.api import open_model
+from ..registration.template import default_template
 from ..transforms.views import open_output
 from . import figures as figs
 from .groundtruth_steps import best_method, evaluate_chains
@@ -79,7 +79,7 @@ class EvaluationResult:
 
     def moved_to(self, out: Path) -> "EvaluationResult":
         """This result with its paths in ``out``: the report is written in a
-        temporary folder (:func:`d3dfacs.outdir.staged_out`) renamed there."""
+        temporary folder (:func:`d3dfacs.runtime.outdir.staged_out`) renamed there."""
         return dataclasses.replace(self, out=out, report_path=out / self.report_path.name,
                                    figures={k: out / p.name for k, p in self.figures.items()})
 
@@ -242,7 +242,7 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
         Sequence selection (as ``d3dfacs.transforms.run``'s).
     out : path-like
         Report folder: ``report.md``, ``*.csv``, ``*.parquet``, ``*.png``.
-        Written all-or-nothing (:func:`d3dfacs.outdir.staged_out`): new,
+        Written all-or-nothing (:func:`d3dfacs.runtime.outdir.staged_out`): new,
         empty or, with ``overwrite``, an earlier report, replaced only once
         the new one is complete; a failure leaves it as it was.
     model : str, optional

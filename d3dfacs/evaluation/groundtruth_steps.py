@@ -49,7 +49,7 @@ from ..errors import ParameterError
 from ..geometry.pca import dense_pca
 from ..geometry.procrustes import remove_pose
 from ..names import DONE, global_step, meshes_step, procrustes_step
-from ..transforms.register_global import default_template
+from ..registration.template import default_template
 from ..transforms.views import open_output
 from .dense import canonical_image, dense_error_map
 from .sources import frame_canonical_mesh, step_outputs

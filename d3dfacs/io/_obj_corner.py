@@ -14,7 +14,7 @@ import numba
 import numpy as np
 
 from ._obj_kernels import _BYTES, _ERR, _I8, _ends_token, _fail, _parse_index, _token_end
-from .obj import _E_INDEX_HIGH, _E_INDEX_LOW, _E_INDEX_TOKEN, _E_INDEX_ZERO
+from ._obj_codes import _E_INDEX_HIGH, _E_INDEX_LOW, _E_INDEX_TOKEN, _E_INDEX_ZERO
 
 
 @numba.njit(_I8(_I8, _I8, _I8, _I8, _I8, _I8, numba.boolean, _BYTES, _ERR), cache=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .obj import (_E_CORNER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INTERNAL, _E_MIXED_FILE,
+from ._obj_codes import (_E_CORNER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INTERNAL, _E_MIXED_FILE,
                   _E_MIXED_LINE, _E_NUMBER, _E_STATEMENT)
 
 # Exact powers of ten: 10**22 is the largest that a float64 holds exactly.

@@ -150,9 +150,9 @@ class ObjMesh:
 _FORM_NAMES = ("v", "v/vt", "v/vt/vn", "v//vn")
 
 # Error codes returned by the parser (the Python side words them)
-(_E_NUMBER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INDEX_TOKEN, _E_INDEX_ZERO,
- _E_INDEX_HIGH, _E_INDEX_LOW, _E_MIXED_LINE, _E_MIXED_FILE, _E_STATEMENT,
- _E_INTERNAL, _E_CORNER) = range(1, 13)  # _E_CORNER: one of the _E_INDEX_* (_obj_corner)
+from ._obj_codes import (_E_CORNER, _E_FEW_COORDS, _E_FEW_CORNERS, _E_INDEX_HIGH,  # noqa: E402
+                         _E_INDEX_LOW, _E_INDEX_TOKEN, _E_INDEX_ZERO, _E_MIXED_FILE,
+                         _E_MIXED_LINE, _E_NUMBER, _E_STATEMENT)
 
 _KIND_NAMES = ("v", "vt", "vn")
 _NEEDED = (3, 2, 3)

@@ -25,7 +25,7 @@ How it stays safe and small:
 - everything is written into a sibling folder ``OUT.partial-<token>`` that
   is renamed to ``OUT`` only when complete, and removed on any failure, so
   a half-materialised subset is never left behind
-  (:func:`d3dfacs.outdir.staged_out`);
+  (:func:`d3dfacs.runtime.outdir.staged_out`);
 - arrays are copied file by file (Zarr chunk objects, through a 1 MiB
   buffer) and every copied chunk is then decoded once, so a damaged source
   chunk fails the copy instead of being passed on; no array is ever held
@@ -291,7 +291,7 @@ def _missing_message(parent, stage: Stage, missing: pd.DataFrame) -> str:
 
 def _compute_plan(parent, stage: Stage, selection: pd.DataFrame) -> list[tuple]:
     """(transform, params, rows) to run, in order, to produce the stage."""
-    from ..transforms.register_global import default_template
+    from ..registration.template import default_template
 
     if stage.kind == "rasterised":
         return [("rasterise", {}, selection)]

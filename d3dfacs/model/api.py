@@ -8,8 +8,21 @@ import pandas as pd
 
 from ..errors import ParameterError
 from ..runtime.outdir import check_files, check_out, staged_out
-from ..names import DONE, model_step, procrustes_step
-from .linear import resynthesis_report, resynthesise
+from ..names import AGGREGATE_ID, DONE, MODEL_PREFIX, model_step, procrustes_step
+from .linear import MorphableModel, load_model, resynthesis_report, resynthesise
+
+
+def open_model(store, name: str) -> "MorphableModel":
+    """The model ``name`` built in ``store`` (a :class:`~d3dfacs.model.MorphableModel`)."""
+    derived = store.table("derived")
+    row = derived[(derived["sequence_id"] == AGGREGATE_ID) & (derived["step"] == model_step(name))
+                  & (derived["status"] == DONE)]
+    if row.empty:
+        built = sorted(s[len(MODEL_PREFIX):] for s in derived["step"].unique()
+                       if s.startswith(MODEL_PREFIX))
+        raise ParameterError(f"no model {name!r} in {store.url}; built: {built or 'none'} "
+                             f"(run 'd3dfacs run STORE build_model --param name={name}')")
+    return load_model(store.zarr_root[row.iloc[0]["array_path"]], name)
 
 
 def sequence_parameters(store, model_name: str, sequence_id: str) -> tuple[np.ndarray, str]:
@@ -29,7 +42,7 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
                           overwrite: bool = False) -> tuple[list[Path], pd.DataFrame]:
     """Write a sequence re-synthesised from its parameters (eq. 3).
 
-    ``out_dir`` is written all-or-nothing (:func:`d3dfacs.outdir.staged_out`):
+    ``out_dir`` is written all-or-nothing (:func:`d3dfacs.runtime.outdir.staged_out`):
     new, empty or, with ``overwrite``, an earlier d3dfacs output, replaced
     only once every mesh is written; a failure leaves it as it was.
 
@@ -49,7 +62,6 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
     target = check_out(out_dir, overwrite=overwrite)
     from ..io.obj import write_obj
     from ..io.ply import write_ply
-    from ..transforms.build_model import open_model
     full_model = open_model(store, model_name)
     b_t, aligned_step = sequence_parameters(store, model_name, sequence_id)
     model = full_model
@@ -105,7 +117,6 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
         model has no UV texture model).
     """
     from .linear import export_textured_obj, model_texture_image, textured_obj_paths
-    from ..transforms.build_model import open_model
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
     check_files(list(textured_obj_paths(out_path).values()), overwrite=overwrite)

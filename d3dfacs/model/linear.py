@@ -953,7 +953,7 @@ def export_textured_obj(mesh: np.ndarray, faces: np.ndarray, uv: np.ndarray,
     overwrite : bool
         Replace existing files of these three names; without it they are an
         error. The three are written all-or-nothing
-        (:func:`d3dfacs.outdir.staged_files`): a failure replaces none, and
+        (:func:`d3dfacs.runtime.outdir.staged_files`): a failure replaces none, and
         no other file beside them is touched.
 
     Returns

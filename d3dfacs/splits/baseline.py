@@ -242,7 +242,7 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
     write : bool
         Write ``DIR/baseline.csv`` (this table), ``DIR/baseline_folds.csv``
         (per fold and AU) and the bar chart ``DIR/baseline_f1.png``, all
-        three or none (:func:`d3dfacs.outdir.staged_files`).
+        three or none (:func:`d3dfacs.runtime.outdir.staged_files`).
     store : Store, optional
         For reference features.
     overwrite : bool
@@ -258,7 +258,7 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
         ``attrs["per_fold"]`` holds the per-fold table (with each fold's
         ``n_components``, 0 for ``"all"``).
     """
-    from .make import open_labelled, read_meta
+    from .read import open_labelled, read_meta
     directory = Path(directory)
     meta = read_meta(directory)
     if meta.get("features") is None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
+from .read import _fold_subjects, open_labelled
 
 
 class SplitDataset:
@@ -31,7 +32,6 @@ class SplitDataset:
     """
 
     def __init__(self, directory, fold: int = 0, part: str = "train", *, store=None):
-        from .make import _fold_subjects, open_labelled
         if part not in ("train", "test"):
             raise ParameterError(f"part must be 'train' or 'test', not {part!r}")
         folder = open_labelled(directory, store=store)
@@ -79,3 +79,9 @@ class SplitDataset:
             if name in self.rows:
                 columns[name] = self.rows[name].tolist()
         return datasets.Dataset.from_dict(columns)
+
+
+def open(directory, fold: int = 0, part: str = "train", *, store=None):  # noqa: A001
+    """One fold's ``part`` (``"train"``/``"test"``) as a Dataset with ``len``
+    and ``[i] -> (x, y)``; see :class:`d3dfacs.splits.dataset.SplitDataset`."""
+    return SplitDataset(directory, fold, part, store=store)

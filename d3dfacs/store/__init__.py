@@ -227,11 +227,6 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
             expert=expert, min_frames=min_frames, max_frames=max_frames,
             peak_window=peak_window).to_pandas()
 
-    def sequence(self, sequence_id: str):
-        """One sequence's stages by name, as xarray; see :mod:`d3dfacs.access`."""
-        from ..access.front import sequence
-        return sequence(self, sequence_id)
-
     def sql(self, query: str) -> pd.DataFrame:
         """Run DuckDB SQL over the current tables; see :func:`d3dfacs.store.query.sql`."""
         from . import query as _query

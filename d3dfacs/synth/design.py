@@ -150,7 +150,7 @@ def _folder(combo: tuple[int, ...], subject: str) -> str:
     for name in UNSORTED_FOLDERS + TABLE2_COMBOS:
         if _key(name) == combo:
             return name
-    from .writer import stable_key
+    from .naming import stable_key
     if len(combo) >= 2 and stable_key(f"{subject}/{bare}") % 16 == 0:
         return "+".join(map(str, combo[1:] + combo[:1]))   # e.g. 12+25 -> 25+12
     return bare
@@ -158,7 +158,7 @@ def _folder(combo: tuple[int, ...], subject: str) -> str:
 
 @functools.lru_cache(maxsize=8)
 def _design(seed: int) -> pd.DataFrame:
-    from .writer import draw_codes, sequence_seed
+    from .naming import draw_codes, sequence_seed
     assigned = _assign(_solve_counts())
     rows = []
     for subject in PAPER_SUBJECTS:

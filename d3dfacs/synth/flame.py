@@ -85,7 +85,7 @@ def write_flame_sequence(root: Path, shape, seed: int, subject: str, folder: str
     """
     from .face import landmark_params, neutral_surface
     from .frame import _write_npz
-    from .writer import frame_stem
+    from .naming import frame_stem
     params, faces = flame_topology()
     seq_dir = Path(root) / subject / folder
     seq_dir.mkdir(parents=True, exist_ok=True)

@@ -5,8 +5,6 @@ import functools
 
 import json
 import os
-import re
-import zlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -26,17 +24,13 @@ from .frame import render_frame, write_frame_files
 from .presets import DEMOGRAPHICS, EXPERTS, Preset, get_preset
 from .difficulty import Difficulty, get_difficulty
 from .sequence import SequencePlan, plan_performance, plan_sequence
+from .naming import draw_codes, folder_numbers, frame_stem, sequence_seed, stable_key  # noqa: F401
 from .texture import albedo_resolution_mm, make_albedo
 
 #: Version of the raw-corpus layout written here (``schemas/raw_corpus.md``).
 RAW_CORPUS_VERSION = 1
 #: Annotator noise of the manual landmarks at 1280 columns (px).
 ANNOTATOR_NOISE_PX = 1.0
-# Codes that FACS codes without intensity (action descriptors, eye turns).
-_NO_INTENSITY = {19, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 43, 61, 62, 63, 64}
-# Codes that are sometimes coded one-sided.
-_LATERAL = {1, 2, 4, 6, 7, 10, 12, 14, 15, 20}
-_TOKEN_NUMBER = re.compile(r"^[LRUTBA]?(\d{1,3})[A-E]?$")
 
 
 @dataclass
@@ -88,55 +82,6 @@ class CorpusManifest:
                 self.sequences["mean_vertices"], weights=self.sequences["n_frames"])))),
             "UV map": f"{self.resolution[0]}x{self.resolution[1]}" if self.format == "obj" else "-",
             "MB on disk": round(self.disk_mb(), 1)}])
-
-
-def stable_key(text: str) -> int:
-    """A process-independent 32-bit key of a string (for seeding)."""
-    return zlib.crc32(text.encode("utf-8"))
-
-
-def sequence_seed(seed: int, subject: str, folder: str, *extra: int) -> np.random.SeedSequence:
-    """The seed of one sequence's (or one of its frames') random stream."""
-    return np.random.SeedSequence([int(seed), stable_key(subject), stable_key(folder), *extra])
-
-
-def folder_numbers(folder: str) -> list[int]:
-    """Code numbers of a folder name or FACS string, in written order."""
-    numbers = []
-    for token in folder.split("+"):
-        match = _TOKEN_NUMBER.match(token.strip())
-        if match is None:
-            raise ParameterError(f"synth: bad sequence name {folder!r}: token {token!r} "
-                                 "is not a FACS code")
-        numbers.append(int(match.group(1)))
-    return numbers
-
-
-def draw_codes(folder: str, rng: np.random.Generator, *, lateral_rate: float = 0.08) -> str:
-    """Peak-frame FACS string for a folder: intensities (and rarely laterality).
-
-    Parameters
-    ----------
-    folder : str
-        Bare code numbers joined by ``+``.
-    rng : numpy Generator
-    lateral_rate : float
-        Probability that a lateralisable AU is coded ``L`` or ``R``.
-
-    Returns
-    -------
-    str
-        Canonical FACS string, e.g. ``"1C+2C+L12B"``.
-    """
-    tokens = []
-    for code in sorted(set(folder_numbers(folder))):
-        intensity = "" if code in _NO_INTENSITY else "BCDE"[
-            int(rng.choice(4, p=[0.15, 0.35, 0.32, 0.18]))]
-        side = ""
-        if code in _LATERAL and rng.random() < lateral_rate:
-            side = "L" if rng.random() < 0.5 else "R"
-        tokens.append(f"{side}{code}{intensity}")
-    return parse_facs("+".join(tokens)).canonical
 
 
 def _resolve_plan(preset: Preset, seed: int, subjects, sequences) -> list[tuple[str, str, str | None]]:
@@ -262,7 +207,7 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
         The corpus root (its parent folders are created): new, empty or,
         with ``overwrite``, an earlier d3dfacs output (a corpus this
         function wrote), replaced only once the new corpus is complete. Written all-or-nothing
-        (:func:`d3dfacs.outdir.staged_out`): a failure leaves it as it was.
+        (:func:`d3dfacs.runtime.outdir.staged_out`): a failure leaves it as it was.
     preset : str or Preset
         ``"tiny"``, ``"small"``, ``"table2"`` or ``"paper"`` (see
         :data:`d3dfacs.synth.PRESETS`).
@@ -403,11 +348,6 @@ def _run_sequences(tasks, workers: int | None, bar):
         for task, future in zip(tasks, futures):
             yield future.result()
             bar.update(len(task[4].frames))
-
-
-def frame_stem(folder: str, frame_number: int) -> str:
-    """``<combo>_<NNN>``: the file stem of one frame."""
-    return f"{folder}_{int(frame_number):03d}"
 
 
 def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: SequencePlan, laterality,

@@ -6,63 +6,9 @@ Run one with :func:`run` or ``d3dfacs run STORE STEP``.
 """
 from __future__ import annotations
 
-import functools
-import importlib
-import pkgutil
-
-from ..errors import ParameterError
 from .base import RAW_STEP, OutputSpec, Param, Transform, fingerprint
+from .registry import available, get_transform
 from .runner import RunReport, run
-
-_FRAMEWORK_MODULES = {"base", "runner", "provenance", "views"}
-
-
-@functools.lru_cache(maxsize=1)
-def _registry() -> dict[str, Transform]:
-    found = {}
-    for info in pkgutil.iter_modules(__path__):
-        if info.name.startswith("_") or info.name in _FRAMEWORK_MODULES:
-            continue
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        transform = getattr(module, "TRANSFORM", None)
-        if isinstance(transform, Transform):
-            found[transform.name] = transform
-    return found
-
-
-def available() -> list[str]:
-    """Names of the registered transforms, in pipeline order."""
-    registry = _registry()
-    return sorted(registry, key=lambda n: (registry[n].extra.get("order", 100), n))
-
-
-def get_transform(name: str) -> Transform:
-    """The registered transform called ``name``."""
-    transform = _own_module_transform(name)
-    if transform is not None:
-        return transform
-    try:
-        return _registry()[name]
-    except KeyError:
-        raise ParameterError(f"no transform {name!r}; available: {available()}") from None
-
-
-def _own_module_transform(name: str) -> Transform | None:
-    """The transform ``name`` if its module has its name (each step's does),
-    found without importing every step: the registration steps import SciPy's
-    optimiser and OpenCV's flow, about 0.5 s of a ``run rasterise`` start
-    (issue 15). None if there is no such module, or it defines another step."""
-    if not name.isidentifier() or name.startswith("_") or name in _FRAMEWORK_MODULES:
-        return None
-    try:
-        module = importlib.import_module(f"{__name__}.{name}")
-    except ModuleNotFoundError as missing:
-        if missing.name != f"{__name__}.{name}":
-            raise  # the step exists but a module it imports does not
-        return None
-    transform = getattr(module, "TRANSFORM", None)
-    return transform if isinstance(transform, Transform) and transform.name == name else None
-
 
 __all__ = ["RAW_STEP", "OutputSpec", "Param", "Transform", "RunReport", "available",
            "fingerprint", "get_transform", "run"]

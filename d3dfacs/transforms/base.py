@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 from ..errors import ParameterError
-from ..names import RAW as RAW_STEP  # re-exported
+from ..names import AGGREGATE_ID, RAW as RAW_STEP  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)
@@ -214,8 +214,6 @@ def fingerprint(name: str, version: str, params: Mapping[str, Any],
                          sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()
 
-
-AGGREGATE_ID = "*"
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from ..errors import ParameterError
 from ..model.linear import (build_model, learn_au_displacements, load_model, save_model,
                             texture_region, texture_size, uv_texture_samples)
 from ..geometry.pca import concatenated_blocks
+from ..model.api import open_model  # noqa: F401 (re-exported: its old home)
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
                    whole_array_chunks)
 from ..names import (DEFAULT_METHOD, DEFAULT_MODEL, DONE, MODEL_PREFIX,
@@ -132,20 +133,6 @@ class BuildModel(AggregateTransform):
                    "n_vertices": model.n_vertices, "shape_components": model.shape.n_components,
                    "texture_components": 0 if model.texture is None else model.texture.n_components}
         return summaries, overall
-
-
-def open_model(store, name: str):
-    """The model ``name`` built in ``store`` (a :class:`~d3dfacs.model.MorphableModel`)."""
-    derived = store.table("derived")
-    row = derived[(derived["sequence_id"] == AGGREGATE_ID) & (derived["step"] == model_step(name))
-                  & (derived["status"] == DONE)]
-    if row.empty:
-        built = sorted(s[len(MODEL_PREFIX):] for s in derived["step"].unique()
-                       if s.startswith(MODEL_PREFIX))
-        raise ParameterError(f"no model {name!r} in {store.url}; built: {built or 'none'} "
-                             f"(run 'd3dfacs run STORE build_model --param name={name}')")
-    return load_model(store.zarr_root[row.iloc[0]["array_path"]], name)
-
 
 
 TRANSFORM = BuildModel(

@@ -29,20 +29,10 @@ from ..registration.track import register_to_template
 from ..registration.warp import compose, compose_planes, count_folds, warp_planes
 from ._register import (CACHE_VIEWS, RASTERISE_STEP, field_outputs, load_sequence,
                         rendering_outputs, view_sources, write_resampled, write_warp_field)
+from ..registration.template import default_template, subject_template  # noqa: F401
 from .base import RAW_STEP, OutputSpec, Param, Transform, whole_array_chunks
 from .views import displacement_planes, open_output
 
-
-
-def default_template(sequences) -> str:
-    """The first sequence (by folder) of the first subject (by name)."""
-    first = sequences.sort_values(["subject", "folder"]).iloc[0]
-    return str(first["sequence_id"])
-
-
-def subject_template(sequences, subject: str) -> str:
-    """The first sequence (by folder) of ``subject``: its own template."""
-    return default_template(sequences[sequences["subject"] == subject])
 
 
 def bind_template(store, params) -> dict:

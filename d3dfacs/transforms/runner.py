@@ -207,7 +207,7 @@ def _one_thread_per_worker() -> None:
 def execute_task(spec: TaskSpec) -> TaskResult:
     """Compute one sequence in this process (a worker or the coordinator)."""
     from ..store import Store
-    from . import get_transform
+    from .registry import get_transform
 
     started = time.perf_counter()
     _one_thread_per_worker()
@@ -483,7 +483,7 @@ def run(store, transform: Transform | str, *, where=None, params: Mapping | None
     -------
     RunReport
     """
-    from . import get_transform
+    from .registry import get_transform
 
     transform = get_transform(transform) if isinstance(transform, str) else transform
     resolved = transform.resolve_params(params)

@@ -154,7 +154,7 @@ class ViewerData:
 
     @lru_cache(maxsize=8)
     def model(self, name: str):
-        from ..transforms.build_model import open_model
+        from ..model.api import open_model
         if name not in self.models():
             raise NotFound(f"no model {name!r}")
         return open_model(self.store, name)

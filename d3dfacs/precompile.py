@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import D3dfacsError
+from .errors import D3dfacsError
 
 #: The micro corpus: sizes do not change a kernel's argument types.
 MICRO = {"preset": "tiny", "subjects": 1, "sequences": 1, "n_frames": 3}
@@ -53,7 +53,7 @@ def compile_kernels() -> CompileReport:
         The micro job did not complete (a kernel that does not compile
         shows here rather than in the user's first job).
     """
-    from .cachedir import numba_cache_dir
+    from .runtime.cachedir import numba_cache_dir
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="d3dfacs-compile-") as tmp:
         _micro_job(Path(tmp))
@@ -63,10 +63,10 @@ def compile_kernels() -> CompileReport:
 
 
 def _micro_job(tmp: Path) -> None:
-    from ..ingest.ingest_raw import ingest
-    from ..store import Store
-    from ..synth import generate_corpus
-    from ..transforms import run
+    from .ingest.ingest_raw import ingest
+    from .store import Store
+    from .synth import generate_corpus
+    from .transforms import run
     raw, store_dir = tmp / "raw", tmp / "store"
     generate_corpus(raw, **MICRO, progress=False, workers=1)
     report = ingest(raw, store_dir, workers=1, progress=False)
