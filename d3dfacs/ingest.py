@@ -300,6 +300,11 @@ def _files_by_frame(folder: Path, pattern: re.Pattern, exts: set[str],
     return found, clashes
 
 
+#: Where subjects come from when a RAW has no ``subjects.csv``.
+PACKAGED_SUBJECTS = "d3dfacs.catalog/d3dfacs_subjects.csv"
+SUBJECT_FIELDS = ("facs_expert", "sex", "age")
+
+
 def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
     """``RAW/subjects.csv`` (``subject,facs_expert,sex,age``), else the packaged table.
 
@@ -316,13 +321,15 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
     if path.exists() and linked_out is None:
         source, text = "subjects.csv", path.read_text(encoding="utf-8", errors="replace")
     else:
-        source = "d3dfacs.catalog/d3dfacs_subjects.csv"
+        source = PACKAGED_SUBJECTS
         text = resources.files("d3dfacs.catalog").joinpath("d3dfacs_subjects.csv").read_text()
     rows = []
     reader = csv.DictReader(io.StringIO(text))
     if not reader.fieldnames or "subject" not in reader.fieldnames:
         errors.append(_error_row("no 'subject' column in the header", "subjects", path=source, line=1))
-        return pd.DataFrame(columns=["subject", "facs_expert", "sex", "age"]), errors
+        frame = pd.DataFrame(columns=["subject", "facs_expert", "sex", "age"])
+        frame.attrs["source"] = source
+        return frame, errors
     for line, record in enumerate(reader, start=2):
         name = (record.get("subject") or "").strip()
         if not name:
@@ -345,7 +352,9 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
                                          "subjects", path=source, line=line))
         rows.append({"subject": name, "facs_expert": expert,
                      "sex": (record.get("sex") or "").strip() or None, "age": age})
-    return pd.DataFrame(rows, columns=["subject", "facs_expert", "sex", "age"]), errors
+    frame = pd.DataFrame(rows, columns=["subject", "facs_expert", "sex", "age"])
+    frame.attrs["source"] = source  # the packaged table only fills gaps (_subjects_table)
+    return frame, errors
 
 
 def _read_coding(raw: Path) -> tuple[dict, list[dict], dict]:
@@ -902,7 +911,7 @@ def ingest(raw: "str | os.PathLike", store_url: "str | os.PathLike", *, format: 
     _require_corpus(raw)  # before a store is created: a mistyped RAW must leave nothing
     store = Store.create(store_url, storage_options=storage_options, exist_ok=True)
     # One writer at a time: a concurrent ingest would plan against a
-    # catalogue the other is changing (and its subjects table is rebuilt whole).
+    # catalogue the other is changing (and merge its subjects table into a stale one).
     with store.run_lock(timeout=lock_timeout, on_wait=on_lock_wait):
         store.refresh()
         return _ingest_locked(store, raw, started, format=format,
@@ -1017,7 +1026,7 @@ def _commit(store: Store, batch: _Batch, subject_info: pd.DataFrame, view: pd.Da
     updates = {name: catalogue.conform(name, rows) for name, rows in (
         ("sequences", batch.sequences), ("frames", batch.frames), ("au_codes", batch.au_codes),
         ("annotations", batch.annotations), ("ingest_errors", batch.errors))}
-    updates["subjects"] = _subjects_table(subject_info, view)
+    updates["subjects"] = _subjects_table(subject_info, view, store.table("subjects"))
     # typed, so that an empty batch filters on an empty string set, not a null one
     error_filter = pc.field("sequence_id").isin(
         pa.array(sorted(set(touched) | set(batch.unchanged)), type=pa.string()))
@@ -1049,25 +1058,57 @@ def _same_rows(current: "pa.Table", new: "pa.Table") -> bool:
     return a.equals(b)
 
 
-def _subjects_table(info: pd.DataFrame, view: pd.DataFrame) -> pd.DataFrame:
-    names = sorted(set(info["subject"]) | set(view["subject"]))
-    info = info.drop_duplicates("subject").set_index("subject")
+def _subjects_table(info: pd.DataFrame, view: pd.DataFrame,
+                    current: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The subjects table after this ingest, merged into the store's ``current`` one.
+
+    Every subject the store has, this RAW's subject table names, or a
+    catalogued sequence belongs to gets a row. The facs_expert/sex/age of a
+    subject that this RAW's own ``subjects.csv`` lists are taken from it;
+    the packaged table (a RAW without ``subjects.csv``) only fills values
+    the store does not have; every other row keeps its values and its
+    ``subject_id`` (issue 26: a second RAW once set other subjects' to
+    null). New subjects get the next ids, in name order. ``n_sequences`` and
+    ``n_frames`` are counted from ``view`` (every catalogued sequence).
+    """
+    fields = list(SUBJECT_FIELDS)
+    if current is None or current.empty:
+        current = pd.DataFrame(columns=["subject_id", "subject", *fields])
+    current = current.drop_duplicates("subject", keep="last").set_index("subject")
+    only_gaps = info.attrs.get("source") == PACKAGED_SUBJECTS
+    info = info.drop_duplicates("subject", keep="last").set_index("subject")
+    names = sorted(set(current.index) | set(info.index) | set(view["subject"]))
     counts = view.groupby("subject")["n_frames"].agg(["count", "sum"])
+    ids = {name: int(current.at[name, "subject_id"]) for name in current.index
+           if pd.notna(current.at[name, "subject_id"])}
+    next_id = max(ids.values(), default=-1) + 1
     rows = []
-    for subject_id, name in enumerate(names):
-        known = name in info.index
+    for name in names:
+        if name not in ids:
+            ids[name], next_id = next_id, next_id + 1
+        values = {f: _value(current, name, f) for f in fields}
+        if name in info.index:
+            given = {f: _value(info, name, f) for f in fields}
+            values = ({f: given[f] if values[f] is None else values[f] for f in fields}
+                      if only_gaps else given)
         rows.append({
-            "subject_id": subject_id, "subject": name,
-            "facs_expert": info.at[name, "facs_expert"] if known else None,
-            "sex": info.at[name, "sex"] if known else None,
-            "age": info.at[name, "age"] if known else None,
+            "subject_id": ids[name], "subject": name, **values,
             "n_sequences": int(counts.at[name, "count"]) if name in counts.index else 0,
             "n_frames": int(counts.at[name, "sum"]) if name in counts.index else 0})
-    frame = pd.DataFrame(rows, columns=["subject_id", "subject", "facs_expert", "sex", "age",
+    frame = pd.DataFrame(rows, columns=["subject_id", "subject", *fields,
                                         "n_sequences", "n_frames"])
-    for column in ("facs_expert", "sex", "age"):
+    frame = frame.sort_values("subject_id", kind="stable").reset_index(drop=True)
+    for column in fields:
         frame[column] = frame[column].astype(object).where(frame[column].notna(), None)
     return frame
+
+
+def _value(table: pd.DataFrame, name: str, column: str):
+    """``table.at[name, column]``, None where missing or null."""
+    if name not in table.index or column not in table.columns:
+        return None
+    value = table.at[name, column]
+    return None if pd.isna(value) else (value.item() if hasattr(value, "item") else value)
 
 
 #: Measured in-process ingest cost per MB of source files (OBJ + BMP), and

@@ -313,3 +313,58 @@ def test_batches_that_divide_the_corpus_exactly(tiny_corpus, tmp_path, batch_siz
     store = Store.open(tmp_path / f"store{batch_size}")
     assert len(store.table("sequences")) == 6 and report.catalog_version is not None
     assert len(store.table("frames")) == 60
+
+
+def _raw_of(source: Path, target: Path, renames: dict, subjects_csv: str) -> Path:
+    """A RAW of ``source``'s subjects in ``renames`` (old -> new name), with
+    its own ``subjects.csv`` (annotations and ground truth left out)."""
+    target.mkdir()
+    for old, new in renames.items():
+        shutil.copytree(source / old, target / new)
+    with open(source / "facs_coding.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["subject"] in renames]
+    with open(target / "facs_coding.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({**r, "subject": renames[r["subject"]]} for r in rows)
+    (target / "subjects.csv").write_text(subjects_csv)
+    return target
+
+
+def _experts(url) -> int:
+    code, out = run_cli("query", url, "--expert", "--format", "csv")
+    assert code == 0
+    return len(out.strip().splitlines()) - 1  # minus the header
+
+
+def test_second_ingest_keeps_other_subjects_metadata(tiny_corpus, tmp_path):
+    """Issue 26: ingesting a RAW of other subjects set the first RAW's
+    subjects' facs_expert, sex and age to null (``query --expert``: 6 -> 0)."""
+    first = _raw_of(tiny_corpus, tmp_path / "a", {"Eva": "Eva", "Joe": "Joe"},
+                    "subject,facs_expert,sex,age\nEva,true,F,27\nJoe,true,M,33\n")
+    second = _raw_of(tiny_corpus, tmp_path / "b", {"Joe": "Ann"},
+                     "subject,facs_expert,sex,age\nAnn,false,F,41\n")
+    url = tmp_path / "store"
+    ingest(first, url, workers=1, progress=False)
+    before = Store.open(url).table("subjects").set_index("subject")
+    assert _experts(url) == 6
+    report = ingest(second, url, workers=1, progress=False)
+    assert len(report.ingested) == 3
+    after = Store.open(url).table("subjects").set_index("subject")
+    assert sorted(after.index) == ["Ann", "Eva", "Joe"]
+    pd.testing.assert_frame_equal(after.loc[["Eva", "Joe"]], before.loc[["Eva", "Joe"]])
+    assert after.loc["Ann", ["facs_expert", "sex", "age", "n_sequences"]].tolist() == \
+        [False, "F", 41, 3]
+    assert _experts(url) == 6
+    # A RAW without subjects.csv (the packaged table) fills gaps, never overwrites.
+    third = _raw_of(tiny_corpus, tmp_path / "c", {"Eva": "Eva"}, "")
+    (third / "subjects.csv").unlink()
+    ingest(third, url, workers=1, progress=False)
+    assert _experts(url) == 6
+    # The same RAW's subjects.csv changing a value: that subject's row is updated.
+    (first / "subjects.csv").write_text("subject,facs_expert,sex,age\nEva,false,F,28\n"
+                                        "Joe,true,M,33\n")
+    ingest(first, url, workers=1, progress=False)
+    final = Store.open(url).table("subjects").set_index("subject")
+    assert final.loc["Eva", ["facs_expert", "age"]].tolist() == [False, 28]
+    assert final.loc["Ann", "sex"] == "F" and _experts(url) == 3
