@@ -53,7 +53,8 @@ from .catalogue import TABLE_NAMES
 from .errors import D3dfacsError, StoreError
 from .names import DONE
 from .store import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
-from .store.codecs import chunk_crc, crc_matches
+from .store.arrays import chunk_array_dir
+from .store.codecs import chunk_crc, crc_matches, ends_with_crc32c
 
 QUARANTINE = "_quarantine"
 
@@ -208,19 +209,24 @@ def _prefix_problems(store: Store, prefix: str, sequence_id: str, step: str | No
             problems.append(problem)
     if deep and not problems:
         crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
-        problems += _crc_problems(store, base, where, crcs, sequence_id, step)
-        problems += _deep_problems(store, prefix, sequence_id, step, checked=set(crcs))
+        checksummed: dict[str, bool] = {}
+        problems += _crc_problems(store, base, where, crcs, sequence_id, step, checksummed)
+        # Decoded: every array whose chunks no real CRC covers (no crc32c
+        # codec: the recorded "CRC" of stores before issue 26 is its last 4 bytes).
+        covered = {key for key in crcs if checksummed.get(chunk_array_dir(key))}
+        problems += _deep_problems(store, prefix, sequence_id, step, checked=covered)
     return problems
 
 
 def _crc_problems(store: Store, base: str, where: str, crcs: Mapping, sequence_id,
-                  step) -> list[Problem]:
+                  step, checksummed: dict | None = None) -> list[Problem]:
     """Each recorded chunk: its bytes against its own CRC-32C trailer (a bit
-    flip) and that trailer against the one recorded at write (a swap)."""
+    flip) and that trailer against the one recorded at write (a swap).
+    ``checksummed`` is filled with array folder -> ends with crc32c."""
     problems = []
-    checksummed: dict[str, bool] = {}
+    checksummed = {} if checksummed is None else checksummed
     for key, recorded in sorted(crcs.items()):
-        array_dir = key.rsplit("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
+        array_dir = chunk_array_dir(key)
         if array_dir not in checksummed:
             checksummed[array_dir] = _ends_with_crc32c(store.fs, _join(base, array_dir, "zarr.json"))
         try:
@@ -241,10 +247,9 @@ def _crc_problems(store: Store, base: str, where: str, crcs: Mapping, sequence_i
 
 def _ends_with_crc32c(fs, path: str) -> bool:
     try:
-        codecs = json.loads(fs.cat_file(path)).get("codecs") or []
-    except (FileNotFoundError, ValueError, UnicodeDecodeError, AttributeError):
+        return ends_with_crc32c(fs.cat_file(path))
+    except FileNotFoundError:
         return False
-    return bool(codecs) and isinstance(codecs[-1], dict) and codecs[-1].get("name") == "crc32c"
 
 
 def _owned(problems: list[Problem], prefix: str) -> list[Problem]:

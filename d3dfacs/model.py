@@ -742,9 +742,11 @@ def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
 
 
 def _write(group, path: str, data: np.ndarray, dims: list[str], units: str = "1") -> None:
+    from .store.codecs import default_compressor  # the store's chain: ends with crc32c
     data = np.asarray(data)
     array = group.create_array(path, shape=data.shape, dtype=data.dtype,
                                chunks=_chunks(data.shape), dimension_names=dims,
+                               compressors=default_compressor(data.dtype, dims),
                                attributes={"units": units})
     if data.size:
         array[...] = data
@@ -818,10 +820,12 @@ def list_models(group) -> list[str]:
 
 
 def _read(g, path: str) -> np.ndarray:
+    from .store.chunk_read import read_array
     try:
-        return np.asarray(g[path][...])
+        array = g[path]
     except KeyError as exc:
         raise StoreError(f"{g.store_path}: model array {path!r} is missing") from exc
+    return read_array(array)  # a damaged chunk: a StoreError naming its file
 
 
 def _read_linear(g, path: str) -> LinearModel:

@@ -17,20 +17,28 @@ import zarr
 from ..errors import ParameterError, StoreError
 from ..names import FAILED
 from ..units import cf_attrs
-from .codecs import chunk_crc, default_chunks, default_compressor
+from .codecs import chunk_crc, default_chunks, default_compressor, ends_with_crc32c
 from .paths import _join, _now, check_relative_path, effective_storage_options
 
 
 class _RecordingMixin:
     """A zarr store that remembers the CRC trailer of every object it writes
     (the last 4 bytes a ``crc32c`` codec appended), for the prefix inventory:
-    a swapped or replayed chunk has a valid CRC, but not the recorded one."""
+    a swapped or replayed chunk has a valid CRC, but not the recorded one.
+
+    It also remembers which arrays it wrote the metadata of end their codec
+    chain with ``crc32c`` (``checksummed``: array folder -> bool): only
+    their chunks' last 4 bytes are a CRC (:meth:`ArrayMixin.finish_prefix`)."""
 
     def _start_recording(self) -> None:
         self.written_crc: dict[str, int | None] = {}
+        self.checksummed: dict[str, bool] = {}
 
     async def set(self, key, value, *args, **kwargs):
-        self.written_crc[key] = chunk_crc(value.as_numpy_array()[-4:].tobytes())
+        data = value.as_numpy_array()
+        self.written_crc[key] = chunk_crc(data[-4:].tobytes())
+        if key == "zarr.json" or key.endswith("/zarr.json"):
+            self.checksummed[key[:-len("zarr.json")].rstrip("/")] = ends_with_crc32c(data.tobytes())
         return await super().set(key, value, *args, **kwargs)
 
 
@@ -57,6 +65,12 @@ class _FreshPrefixStore(_RecordingMixin, zarr.storage.FsspecStore):
         base = prefix.rstrip("/")
         if not base or any(k == base or k.startswith(base + "/") for k in self.written_crc):
             await super().delete_dir(prefix)
+
+
+def chunk_array_dir(key: str) -> str:
+    """The array folder of a chunk key, relative like the key (zarr v3's
+    default encoding: ``<array>/c/0/1``, or ``<array>/c`` for a 0-d array)."""
+    return key.rsplit("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
 
 
 def prefix_inventory(group: zarr.Group) -> list[str]:
@@ -292,12 +306,17 @@ class ArrayMixin:
         of each chunk this process wrote (``crc32c``: key -> CRC), in the
         same write, so that ``d3dfacs check`` can tell a deleted chunk from
         one zarr never wrote (chunks equal to the fill value are not
-        stored), and a swapped chunk from its own.
+        stored), and a swapped chunk from its own. Only chunks of arrays
+        whose codec chain ends with ``crc32c`` are recorded (any other
+        chunk's last 4 bytes are no checksum: ``check --deep`` decodes those).
         """
         objects = prefix_inventory(group)
-        written = getattr(group.store_path.store, "written_crc", {})
+        store = group.store_path.store
+        written = getattr(store, "written_crc", {})
+        checksummed = getattr(store, "checksummed", {})
         crcs = {key: written[key] for key in objects
-                if not key.endswith("zarr.json") and written.get(key) is not None}
+                if not key.endswith("zarr.json") and written.get(key) is not None
+                and checksummed.get(chunk_array_dir(key), False)}
         group.attrs.update({"complete": True, "objects": objects, "crc32c": crcs})
         for prefix, store in list(self._writers.items()):
             if store is group.store_path.store:

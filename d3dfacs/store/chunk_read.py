@@ -109,3 +109,29 @@ def _contiguous(frame: np.ndarray) -> np.ndarray:
         import cv2
         return cv2.merge(list(planes)).reshape(frame.shape)
     return np.ascontiguousarray(frame)
+
+
+def read_array(array: zarr.Array, where: str | None = None) -> np.ndarray:
+    """``array[...]``, with a chunk that fails its CRC-32C or does not decode
+    reported as a :class:`StoreError` naming its file (``where``, default the
+    array's store path, then the chunk key), never as zarr's bare codec error."""
+    try:
+        return np.asarray(array[...])
+    except (ValueError, RuntimeError, TypeError) as error:
+        key = _bad_chunk(array)
+        place = where or str(array.store_path)
+        raise StoreError(f"{place}/{key or ''}".rstrip("/") + f": chunk does not decode or "
+                         f"fails its checksum ({error})") from None
+
+
+def _bad_chunk(array: zarr.Array) -> str | None:
+    """The key of the first chunk of ``array`` that does not read, if one is found."""
+    import itertools
+    grid = [range(-(-s // c)) for s, c in zip(array.shape, array.chunks)]
+    for coords in itertools.product(*grid):
+        region = tuple(slice(i * c, (i + 1) * c) for i, c in zip(coords, array.chunks))
+        try:
+            array[region] if region else array[...]
+        except (ValueError, RuntimeError, TypeError):
+            return array.metadata.encode_chunk_key(coords)
+    return None

@@ -69,6 +69,21 @@ def default_compressor(dtype: np.dtype, dimension_names: Sequence[str]) -> list:
     return with_checksum(zarr.codecs.BloscCodec(**spec))
 
 
+def ends_with_crc32c(metadata: "bytes | str | dict") -> bool:
+    """Whether an array's ``zarr.json`` (bytes, text or parsed) ends its
+    codec chain with ``crc32c`` (its chunks then end with their CRC)."""
+    import json
+    try:
+        meta = metadata if isinstance(metadata, dict) else json.loads(metadata)
+        codecs = meta.get("codecs") or []
+    except (ValueError, UnicodeDecodeError, AttributeError, TypeError):
+        return False
+    if meta.get("node_type") != "array" or not isinstance(codecs, list) or not codecs:
+        return False
+    last = codecs[-1]
+    return isinstance(last, dict) and last.get("name") == "crc32c"
+
+
 def chunk_crc(data: bytes) -> int | None:
     """The CRC a checksummed chunk carries (its last 4 bytes), or None if short."""
     if len(data) < CRC_BYTES:

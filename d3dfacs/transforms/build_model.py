@@ -149,7 +149,7 @@ def open_model(store, name: str):
 
 
 TRANSFORM = BuildModel(
-    name="build_model", version="2",
+    name="build_model", version="3",  # 3: the model's arrays with crc32c (issue 26)
     description="Build the named PCA shape and texture model; parameterise every sequence.",
     params=(
         Param("name", str, DEFAULT_MODEL, help="model name (several can coexist)"),

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..pca import concatenated_blocks
 from ..procrustes import remove_pose, robust_procrustes
+from ..store.codecs import default_compressor
 from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, meshes_step, procrustes_step
@@ -47,11 +48,14 @@ class Procrustes(AggregateTransform):
             summaries.append({"n_frames": int(n), "rms_before_mm": float(np.mean(before)),
                               "rms_after_mm": float(np.mean(after))})
             start += n
+        # The store's codec chain (ending with crc32c), as every stored array.
         group.create_array("mean_mm", data=gpa.mean_mm.astype(np.float32),
                            dimension_names=("vertex", "xyz"), chunks=gpa.mean_mm.shape,
+                           compressors=default_compressor(np.float32, ("vertex", "xyz")),
                            attributes={"units": "mm"})
         group.create_array("vertex_weight", data=weights.astype(np.float32),
                            dimension_names=("vertex",), chunks=weights.shape,
+                           compressors=default_compressor(np.float32, ("vertex",)),
                            attributes={"units": "1"})
         overall = {"n_frames": int(start), "n_iterations": int(gpa.n_iterations),
                    "converged": bool(gpa.converged),
@@ -63,7 +67,7 @@ class Procrustes(AggregateTransform):
 
 
 TRANSFORM = Procrustes(
-    name="procrustes", version="2",
+    name="procrustes", version="3",  # 3: mean_mm, vertex_weight with crc32c (issue 26)
     description="Remove head pose from the registered meshes by generalised Procrustes analysis.",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS, help="whose registered meshes"),
