@@ -22,6 +22,8 @@ kind                   meaning
 ``rollback``           ``CURRENT`` is older than a version that was once
                        current, or does not chain to its parent's SHA-256
 ``duplicate_key``      two rows of a table share its key
+``bad_name``           a ``derived.step`` (a model's name) that is not a plain
+                       name (markup or path characters: tampering)
 ``uncatalogued``       a complete raw prefix of a sequence the catalogue lacks
                        (and has no ingest error for): a lost update
 =====================  =========================================================
@@ -51,7 +53,7 @@ import pyarrow as pa
 from . import catalogue
 from .catalogue import TABLE_NAMES
 from .errors import D3dfacsError, StoreError
-from .names import DONE
+from .names import DONE, NAME_RULE, is_step
 from .store import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
 from .store.arrays import chunk_array_dir
 from .store.codecs import chunk_crc, crc_matches, ends_with_crc32c
@@ -412,6 +414,13 @@ def _name_problems(tables: Mapping) -> list[Problem]:
         except StoreError as error:
             problems.append(Problem("bad_path", "catalog: sequences", str(error),
                                     row["sequence_id"]))
+    if "derived" in tables:  # steps (model names among them) reach paths and the viewer
+        for row in tables["derived"].select(["sequence_id", "step"]).to_pylist():
+            if not is_step(row["step"]):
+                problems.append(Problem("bad_name", "catalog: derived",
+                                        f"step {row['step']!r} is not a plain step name "
+                                        f"(a transform's, or <kind>_<{NAME_RULE}>)",
+                                        row["sequence_id"], row["step"]))
     return problems
 
 

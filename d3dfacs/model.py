@@ -778,6 +778,8 @@ def save_model(model: MorphableModel, group, *, overwrite: bool = False):
     zarr.Group
         The model's group. The layout is ``schemas/model.md``.
     """
+    from .names import check_name
+    check_name(model.name, "model name")  # a Zarr key, a derived.step, the viewer's text
     parent = _open_group(group, "a")
     if model.name in parent:
         if not overwrite:

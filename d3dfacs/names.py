@@ -83,8 +83,14 @@ AU_MODEL = "au"
 
 
 def model_step(name: str) -> str:
-    """``derived.step`` of Step 6 for the model ``name``: ``model_default``."""
-    return f"{MODEL_PREFIX}{name}"
+    """``derived.step`` of Step 6 for the model ``name``: ``model_default``.
+
+    Raises
+    ------
+    ParameterError
+        ``name`` is not a plain name (:func:`check_name`).
+    """
+    return f"{MODEL_PREFIX}{check_name(name, 'model name')}"
 
 
 def stage_name(step: str) -> str:
@@ -113,6 +119,33 @@ STATES: tuple[str, ...] = (DONE, STALE, MISSING, FAILED)
 
 
 # -- validation -------------------------------------------------------------------
+#: A name the user chooses that becomes part of the catalogue (a model's
+#: name, hence its ``derived.step`` ``model_<name>``): a letter or digit, then
+#: letters, digits, ``_``, ``.`` and ``-``, at most 64 characters. Such names
+#: end up in paths, Zarr keys, the ``model:<name>@...`` feature syntax and the
+#: viewer's page; nothing else is ever needed there (issue 26: a model named
+#: ``<img src=x onerror=...>`` ran script in the viewer).
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
+NAME_RULE = "a letter or digit, then letters, digits, '_', '.' or '-' (at most 64)"
+#: A ``derived.step``: a transform's name or ``<kind>_<method or name>``.
+STEP_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,79}"
+
+
+def check_name(name, field: str = "name") -> str:
+    """``name`` if it is a plain name (:data:`NAME_PATTERN`), else a one-line
+    :class:`ParameterError` naming ``field``."""
+    import re
+    if not isinstance(name, str) or not re.fullmatch(NAME_PATTERN, name):
+        raise ParameterError(f"{field}: {name!r} is not a plain name ({NAME_RULE})")
+    return name
+
+
+def is_step(step) -> bool:
+    """Whether ``step`` has the form of a ``derived.step`` (:data:`STEP_PATTERN`)."""
+    import re
+    return isinstance(step, str) and re.fullmatch(STEP_PATTERN, step) is not None
+
+
 def check_method(method: str, field: str = "method") -> str:
     """``method`` if it is a Step-2 method, else a one-line error listing them."""
     if method not in STEP2_METHODS:

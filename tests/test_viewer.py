@@ -210,3 +210,96 @@ def test_page_draws_texture_landmarks_meshes_and_filters(server, browser, pipeli
     if os.environ.get("D3DFACS_WRITE_SCREENSHOT"):
         target = Path(__file__).resolve().parents[1] / "docs" / "view.png"
         driver.find_element(By.TAG_NAME, "main").screenshot(str(target))
+
+
+# -- stored markup never runs (issue 26) --------------------------------------------------
+
+#: Each payload marks the page if it ever runs as markup: a global and the title.
+PAYLOAD = "<img src=x onerror=\"window.pwned=(window.pwned||0)+1;document.title='pwned'\">"
+#: The cheapest chain to a model: LK's registration only.
+LK_CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
+            ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
+            ("build_model", {"method": "lk"})]
+
+
+@pytest.fixture(scope="module")
+def tampered(tiny_corpus_factory, tmp_path_factory):
+    """A small store whose catalogue was edited behind d3dfacs' back: a model,
+    a mesh stage and a landmark stage whose ``derived.step`` is markup."""
+    from d3dfacs.ingest import ingest
+    from d3dfacs.store import Store
+    from d3dfacs.transforms import run
+    url = tmp_path_factory.mktemp("tampered") / "store"
+    ingest(tiny_corpus_factory(n_frames=4, subjects=2, sequences=["12", "26+25"]), url,
+           workers=1, progress=False)
+    store = Store.open(url, mode="r+")
+    for step, params in LK_CHAIN:
+        assert not run(store, step, params=params, executor="serial", progress=False).failed
+    derived = store.table("derived")
+    forged = []
+    for step, like in ((f"model_{PAYLOAD}", "model_default"), (f"meshes_{PAYLOAD}", "meshes_lk"),
+                       (PAYLOAD, "lk")):
+        rows = derived[derived["step"] == like].copy()
+        rows["step"] = step
+        forged.append(rows)
+    import pandas as pd
+    store.commit({"derived": pd.concat([derived, *forged], ignore_index=True)})
+    return url
+
+
+def test_model_name_with_markup_is_refused_at_write(tampered, capsys):
+    from d3dfacs.cli import main
+    from d3dfacs.store import Store
+    before = Store.open(tampered).catalog_version
+    code = main(["run", str(tampered), "build_model", "--param", "method=lk", "--param",
+                 "name=<img src=x onerror=alert(document.domain)>"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1, err
+    assert "parameter 'name'" in err and "not a plain name" in err
+    assert Store.open(tampered).catalog_version == before  # nothing written
+    from d3dfacs.errors import ParameterError
+    from d3dfacs.model import save_model
+    from d3dfacs.transforms.build_model import open_model
+    model = open_model(Store.open(tampered), "default")
+    import dataclasses
+    with pytest.raises(ParameterError, match="model name"):
+        save_model(dataclasses.replace(model, name="a/../b"), tampered / "elsewhere.zarr")
+
+
+def test_check_flags_a_tampered_step(tampered):
+    from d3dfacs.check import check_store
+    problems = check_store(tampered).problems
+    assert {p.kind for p in problems} == {"bad_name"}, problems  # one per forged row
+    assert {p.step for p in problems} == {f"model_{PAYLOAD}", f"meshes_{PAYLOAD}", PAYLOAD}
+
+
+def test_tampered_steps_run_no_script_in_the_page(tampered, browser):
+    """Main: the model list ran the payload on page load, the mesh list and the
+    landmark toggles when a sequence opened."""
+    from selenium.webdriver.common.by import By
+    from d3dfacs.store import Store
+    server = make_server(Store.open(tampered), 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        driver = browser
+        driver.get(f"http://127.0.0.1:{server.server_address[1]}/")
+        wait_for(driver, "return document.getElementById('catalogue').dataset.count === '4'")
+        wait_for(driver, "return document.getElementById('model-name').options.length === 2")
+        driver.find_element(By.CSS_SELECTOR, "#catalogue tbody tr[data-id='Eva/12']").click()
+        wait_for(driver, "return document.getElementById('texture').dataset.frame === '0'")
+        wait_for(driver, "return document.getElementById('mesh-stage').options.length === 2")
+        wait_for(driver, "return document.querySelectorAll('input.lm').length === 2")
+        import time
+        time.sleep(1.0)  # an <img src=x> fails to load within this
+        assert driver.execute_script("return window.pwned") is None
+        assert driver.title == "d3dfacs view"
+        assert driver.execute_script("return document.querySelectorAll('main img').length") == 0
+        # The names are shown as text, exactly.
+        texts = driver.execute_script(
+            "return [...document.querySelectorAll('#model-name option, #mesh-stage option,"
+            " #landmark-toggles label')].map(e => e.textContent)")
+        assert PAYLOAD in texts and f"meshes:{PAYLOAD}" in texts
+        assert f"model_{PAYLOAD}"[len("model_"):] in texts
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -33,6 +33,9 @@ class Param:
         Allowed values.
     minimum, maximum : float, optional
         Inclusive bounds for numbers.
+    check : callable, optional
+        ``check(value, field) -> value``, raising :class:`ParameterError`
+        (e.g. :func:`d3dfacs.names.check_name` for names that reach the catalogue).
     """
 
     name: str
@@ -42,6 +45,7 @@ class Param:
     choices: tuple | None = None
     minimum: float | None = None
     maximum: float | None = None
+    check: Callable[[Any, str], Any] | None = None
 
     def convert(self, value: Any) -> Any:
         """Coerce and validate ``value``, raising :class:`ParameterError`."""
@@ -58,6 +62,8 @@ class Param:
             raise ParameterError(f"parameter {self.name!r}: {value} < minimum {self.minimum}")
         if self.maximum is not None and value > self.maximum:
             raise ParameterError(f"parameter {self.name!r}: {value} > maximum {self.maximum}")
+        if self.check is not None:
+            value = self.check(value, f"parameter {self.name!r}")
         return value
 
 

@@ -28,7 +28,8 @@ from ..pca import concatenated_blocks
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
                    whole_array_chunks)
 from ..names import (DEFAULT_METHOD, DEFAULT_MODEL, DONE, MODEL_PREFIX,
-                     STEP2_METHODS as METHODS, global_step, model_step, procrustes_step)
+                     STEP2_METHODS as METHODS, check_name, global_step, model_step,
+                     procrustes_step)
 
 
 def _au_basis(model, inputs, b_shape_per_sequence):
@@ -152,7 +153,8 @@ TRANSFORM = BuildModel(
     name="build_model", version="3",  # 3: the model's arrays with crc32c (issue 26)
     description="Build the named PCA shape and texture model; parameterise every sequence.",
     params=(
-        Param("name", str, DEFAULT_MODEL, help="model name (several can coexist)"),
+        Param("name", str, DEFAULT_MODEL, check=check_name,
+              help="model name (several can coexist): letters, digits, _ . -"),
         Param("method", str, DEFAULT_METHOD, choices=METHODS, help="whose aligned meshes"),
         Param("n_components", int, 0, minimum=0, maximum=4096,
               help="components to keep (0: by variance_kept)"),

@@ -202,6 +202,11 @@ def _frame(index, n: int) -> int:
     return index
 
 
+#: The page's scripts are /gl.js and /app.js; nothing inline, no plugins, no framing.
+CSP = ("default-src 'self'; script-src 'self'; object-src 'none'; base-uri 'none'; "
+       "form-action 'none'; frame-ancestors 'none'")
+
+
 class _Handler(BaseHTTPRequestHandler):
     data: ViewerData
     server_version = "d3dfacs-view"
@@ -215,6 +220,9 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
+        # Defence in depth beside app.js's text-only DOM building (issue 26):
+        # only this server's own script files run, never inline handlers.
+        self.send_header("Content-Security-Policy", CSP)
         for key, value in (headers or {}).items():
             self.send_header(key, value)
         self.end_headers()

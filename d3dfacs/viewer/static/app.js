@@ -32,9 +32,11 @@ async function loadCatalogue() {
     const data = await getJSON("/api/catalogue?" + q({aus: $("aus").value, mode: $("mode").value,
                                                       subject: $("subject").value}));
     if (ticket !== state.catalogueTicket) return;  // a newer query is on its way
-    table.tHead.innerHTML = "<tr>" + data.columns.map(c => `<th>${c}</th>`).join("") + "</tr>";
+    const head = document.createElement("tr");
+    for (const c of data.columns) head.appendChild(element("th", c));
+    table.tHead.replaceChildren(head);
     const body = table.tBodies[0];
-    body.innerHTML = "";
+    body.replaceChildren();
     for (const row of data.rows) {
       const tr = body.insertRow();
       tr.dataset.id = row[0];
@@ -61,12 +63,18 @@ async function openSequence(id) {
   $("frame").max = String(seq.frames.length - 1);
   $("frame").value = "0";
   const toggles = $("landmark-toggles");
-  toggles.innerHTML = "landmarks: ";
+  toggles.replaceChildren("landmarks: ");
   for (const stage of seq.landmarks) {
     const colour = STAGE_COLOURS[stage] || [255, 255, 255];
+    const box = document.createElement("input");
+    Object.assign(box, {type: "checkbox", className: "lm"});
+    box.dataset.stage = stage;
+    box.addEventListener("change", e => toggleLandmarks(stage, e.target.checked));
+    const swatch = element("span", "");
+    swatch.className = "swatch";
+    swatch.style.background = `rgb(${colour})`;
     const label = document.createElement("label");
-    label.innerHTML = `<input type="checkbox" class="lm" data-stage="${stage}"><span class="swatch" style="background:rgb(${colour})"></span>${stage}`;
-    label.firstChild.addEventListener("change", e => toggleLandmarks(stage, e.target.checked));
+    label.append(box, swatch, stage);  // text nodes: a stage name is never markup
     toggles.appendChild(label);
   }
   fillSelect($("heat-stage"), seq.dense);
@@ -76,7 +84,15 @@ async function openSequence(id) {
 }
 
 function fillSelect(select, values) {
-  select.innerHTML = values.map(v => `<option>${v}</option>`).join("");
+  select.replaceChildren(...values.map(v => element("option", v)));
+}
+
+// Data (names, steps, catalogue values) only ever reaches the page as text:
+// never through innerHTML (issue 26: a model named <img onerror=...> ran script).
+function element(tag, text) {
+  const node = document.createElement(tag);
+  node.textContent = String(text);
+  return node;
 }
 
 async function texture(index) {
@@ -190,11 +206,14 @@ async function openModel(name) {
   const info = await getJSON("/api/model?" + q({name}));
   state.model = info;
   const sliders = $("mode-sliders");
-  sliders.innerHTML = "";
+  sliders.replaceChildren();
   for (let k = 0; k < info.modes; k++) {
+    const slider = document.createElement("input");
+    Object.assign(slider, {type: "range", className: "mode", min: "-3", max: "3", step: "0.1",
+                           value: "0"});
+    slider.addEventListener("input", () => { $("au-synth").value = ""; synthesise(); });
     const label = document.createElement("label");
-    label.innerHTML = `mode ${k + 1} <input type="range" class="mode" min="-3" max="3" step="0.1" value="0"> `;
-    label.lastElementChild.addEventListener("input", () => { $("au-synth").value = ""; synthesise(); });
+    label.append(`mode ${k + 1} `, slider, " ");
     sliders.appendChild(label);
   }
   $("model-status").textContent = info.has_au_basis ? `AUs: ${info.au_codes.join(", ")}` : "no AU basis";
