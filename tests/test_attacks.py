@@ -98,6 +98,36 @@ def test_two_concurrent_ingests_keep_every_sequence(raw_copy, tmp_path):
     assert any("6 unchanged" in out for out, _ in outputs)
 
 
+def test_two_concurrent_ingests_of_other_subjects_keep_both_subjects_metadata(raw_copy, tmp_path):
+    """Issue 26: the later ingest set the earlier RAW's subjects' facs_expert,
+    sex and age to null (it rebuilt the subjects table from its own RAW)."""
+    raws = {}
+    for subject, line in (("Eva", "Eva,true,F,27"), ("Joe", "Joe,false,M,33")):
+        raw = tmp_path / f"raw_{subject}"
+        raw.mkdir()
+        shutil.copytree(raw_copy / subject, raw / subject)
+        coding = (raw_copy / "facs_coding.csv").read_text().splitlines()
+        (raw / "facs_coding.csv").write_text("\n".join(
+            [coding[0]] + [row for row in coding[1:] if row.startswith(subject + ",")]) + "\n")
+        (raw / "subjects.csv").write_text(f"subject,facs_expert,sex,age\n{line}\n")
+        raws[subject] = raw
+    url = tmp_path / "store"
+    commands = [CLI + ["ingest", str(raws[s]), str(url), "--workers", "1", "--batch-size", "1",
+                       "--no-progress"] for s in ("Eva", "Joe")]
+    first = subprocess.Popen(commands[0], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_writer(url, first)
+    second = subprocess.Popen(commands[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    outputs = [p.communicate(timeout=300) for p in (first, second)]
+    assert [p.returncode for p in (first, second)] == [0, 0], [e[-800:] for _, e in outputs]
+    assert _ids(url) == ALL
+    subjects = Store.open(url).table("subjects").set_index("subject")
+    assert subjects.loc["Eva", ["facs_expert", "sex", "age", "n_sequences"]].tolist() == \
+        [True, "F", 27, 3]
+    assert subjects.loc["Joe", ["facs_expert", "sex", "age", "n_sequences"]].tolist() == \
+        [False, "M", 33, 3]
+    assert len(Store.open(url).sequences(expert=True)) == 3
+
+
 def test_ingest_lock_timeout_names_the_holder(raw_copy, tmp_path):
     url = tmp_path / "store"
     store = Store.create(url)
