@@ -751,7 +751,7 @@ def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
 
 
 def _write(group, path: str, data: np.ndarray, dims: list[str], units: str = "1") -> None:
-    from .store.codecs import default_compressor  # the store's chain: ends with crc32c
+    from ..store.codecs import default_compressor  # the store's chain: ends with crc32c
     data = np.asarray(data)
     array = group.create_array(path, shape=data.shape, dtype=data.dtype,
                                chunks=_chunks(data.shape), dimension_names=dims,
@@ -787,7 +787,7 @@ def save_model(model: MorphableModel, group, *, overwrite: bool = False):
     zarr.Group
         The model's group. The layout is ``schemas/model.md``.
     """
-    from .names import check_name
+    from ..names import check_name
     check_name(model.name, "model name")  # a Zarr key, a derived.step, the viewer's text
     parent = _open_group(group, "a")
     if model.name in parent:
@@ -831,7 +831,7 @@ def list_models(group) -> list[str]:
 
 
 def _read(g, path: str) -> np.ndarray:
-    from .store.chunk_read import read_array
+    from ..store.chunk_read import read_array
     try:
         array = g[path]
     except KeyError as exc:
