@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d3dfacs.errors import FacsParseError, InputError
+from d3dfacs.errors import FacsParseError, InputError, ParameterError
 from d3dfacs.io.coding_sheet import read_coding_sheet
 from d3dfacs.io.landmarks import read_pts, write_pts
 
@@ -134,7 +134,7 @@ def test_pts_round_trip(tmp_path):
 
 
 def test_pts_tolerates_crlf_blank_lines_and_no_version():
-    read = read_pts(b"n_points:  2\r\n\r\n{\r\n1.5 2\r\n-3e1 4.25\r\n}\r\n")
+    read = read_pts(b"n_points:  2\r\n\r\n{\r\n1.5 2\r\n-3e1 4.25\r\n}\r\n", origin=0)
     np.testing.assert_array_equal(read, [[1.5, 2], [-30, 4.25]])
 
 
@@ -167,3 +167,35 @@ def test_pts_expected_points(tmp_path):
     write_pts(path, np.zeros((10, 2)))
     with pytest.raises(InputError, match="ten.pts:2: 10 landmarks, expected 47"):
         read_pts(path, expected_points=47)
+
+
+def test_pts_files_are_written_and_read_in_the_ibug_1_based_convention(tmp_path):
+    """IBUG/300-W .pts files (and menpo, which subtracts 1 on import) put the
+    centre of the top-left pixel at (1, 1); d3dfacs' pixels are 0-based.
+    Oracle: the file's own numbers, parsed with NumPy."""
+    from d3dfacs.io.landmarks import read_pts, write_pts
+    points = np.array([[0.0, 0.0], [412.25, 301.5], [1279.0, 1023.0]])
+    path = tmp_path / "a.pts"
+    write_pts(path, points)
+    body = np.loadtxt(path.read_text().splitlines()[3:-1])
+    np.testing.assert_allclose(body, points + 1)
+    np.testing.assert_allclose(read_pts(path), points)
+    # A 0-based file (synthetic corpora of raw-corpus version 1) reads with origin=0.
+    write_pts(tmp_path / "b.pts", points, origin=0)
+    np.testing.assert_allclose(np.loadtxt((tmp_path / "b.pts").read_text().splitlines()[3:-1]),
+                               points)
+    np.testing.assert_allclose(read_pts(tmp_path / "b.pts", origin=0), points)
+    with pytest.raises(ParameterError, match="origin"):
+        read_pts(path, origin=2)
+
+
+def test_ingest_reads_version_1_synthetic_corpora_as_0_based(tmp_path):
+    import json
+    from d3dfacs.ingest.ingest_raw import _pts_origin
+    assert _pts_origin(tmp_path) == 1  # a real capture tree: IBUG
+    (tmp_path / "groundtruth").mkdir()
+    manifest = tmp_path / "groundtruth" / "manifest.json"
+    manifest.write_text(json.dumps({"generator": "d3dfacs.synth", "format_version": 1}))
+    assert _pts_origin(tmp_path) == 0
+    manifest.write_text(json.dumps({"generator": "d3dfacs.synth", "format_version": 2}))
+    assert _pts_origin(tmp_path) == 1

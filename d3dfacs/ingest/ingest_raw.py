@@ -828,11 +828,24 @@ def _read_groundtruth(spec, raw, arrays, n_vertices) -> None:
                                        ("frame", "row", "col"), {"units": "mm (translation)"})
 
 
+def _pts_origin(raw) -> int:
+    """The ``.pts`` convention of a RAW tree: IBUG 1-based, except synthetic
+    corpora of raw-corpus version 1, which wrote 0-based pixels."""
+    manifest = raw / "groundtruth" / "manifest.json"
+    try:
+        record = json.loads(manifest.read_text())
+    except (OSError, ValueError):
+        return 1
+    old = record.get("generator") == "d3dfacs.synth" and record.get("format_version") == 1
+    return 0 if old else 1
+
+
 def _read_annotations(spec, raw, arrays) -> list[dict]:
     from ..io.landmarks import read_pts
     points, frames, rows = [], [], []
+    origin = _pts_origin(raw) if spec.annotations else 1
     for frame, rel in spec.annotations:
-        landmarks = np.asarray(read_pts(raw / rel, source=rel), dtype=np.float32)
+        landmarks = np.asarray(read_pts(raw / rel, source=rel, origin=origin), dtype=np.float32)
         points.append(landmarks)
         frames.append(frame)
         rows.append({"sequence_id": spec.sequence_id, "frame": frame, "path": rel,

@@ -3,9 +3,17 @@
     version: 1
     n_points: 47
     {
-    412.250 301.500
+    413.250 302.500
     ...
     }
+
+Coordinates are ``x y`` in the IBUG convention, **1-based**: the centre of
+the top-left pixel is ``(1, 1)``, as in the 300-W/IBUG annotations and as
+menpo reads them (it subtracts 1). d3dfacs works in 0-based pixels (pixel
+``[row, col]`` centred at ``(col, row)``, ``schemas/conventions.md``), so
+:func:`write_pts` adds ``origin`` and :func:`read_pts` subtracts it. Files
+in the 0-based convention (synthetic corpora of raw-corpus version 1) are
+read with ``origin=0``.
 """
 from __future__ import annotations
 
@@ -13,20 +21,28 @@ import os
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, ParameterError
 from .obj import _input_bytes
 
 
-def write_pts(path: str | os.PathLike, points_px: np.ndarray) -> None:
+#: The IBUG convention's coordinate of the top-left pixel's centre.
+IBUG_ORIGIN = 1
+
+
+def write_pts(path: str | os.PathLike, points_px: np.ndarray, *,
+              origin: int = IBUG_ORIGIN) -> None:
     """Write landmarks as a ``.pts`` file.
 
     Parameters
     ----------
     path : path-like
     points_px : (n_points, 2) float array
-        ``(x, y)`` pixel positions (see ``schemas/conventions.md``).
+        ``(x, y)`` 0-based pixel positions (see ``schemas/conventions.md``).
+    origin : {1, 0}
+        The file's coordinate of the top-left pixel centre: 1 (IBUG, the
+        default) or 0.
     """
-    points_px = np.asarray(points_px, dtype=np.float64)
+    points_px = np.asarray(points_px, dtype=np.float64) + _origin(origin)
     lines = ["version: 1", f"n_points: {len(points_px)}", "{"]
     lines += [f"{x:.3f} {y:.3f}" for x, y in points_px]
     lines.append("}")
@@ -41,8 +57,14 @@ def _header_value(text: str, key: str, label: str, line: int) -> str:
     return value.strip()
 
 
+def _origin(origin) -> int:
+    if origin not in (0, 1) or isinstance(origin, bool):
+        raise ParameterError(f"origin must be 1 (IBUG) or 0, got {origin!r}")
+    return int(origin)
+
+
 def read_pts(path_or_bytes, *, source: str | None = None,
-             expected_points: int | None = None) -> np.ndarray:
+             expected_points: int | None = None, origin: int = IBUG_ORIGIN) -> np.ndarray:
     """Read a ``.pts`` landmark file.
 
     Parameters
@@ -52,11 +74,14 @@ def read_pts(path_or_bytes, *, source: str | None = None,
         Label for error messages (defaults to the path).
     expected_points : int, optional
         Refuse a file with any other number of points (47 for D3DFACS).
+    origin : {1, 0}
+        The file's coordinate of the top-left pixel centre: 1 (IBUG, the
+        default) or 0.
 
     Returns
     -------
     (n_points, 2) float64
-        ``(x, y)`` pixel positions.
+        ``(x, y)`` 0-based pixel positions.
 
     Raises
     ------
@@ -66,6 +91,7 @@ def read_pts(path_or_bytes, *, source: str | None = None,
         exactly two numbers, or a point count other than ``n_points`` (or
         ``expected_points``).
     """
+    shift = _origin(origin)
     data, label = _input_bytes(path_or_bytes, source)
     try:
         text = data.decode("utf-8-sig")
@@ -120,4 +146,4 @@ def read_pts(path_or_bytes, *, source: str | None = None,
             raise InputError(f"bad number in {content[:40]!r}", source=label, line=line) from None
         if not np.isfinite(points[k]).all():
             raise InputError(f"non-finite landmark {content[:40]!r}", source=label, line=line)
-    return points
+    return points - shift

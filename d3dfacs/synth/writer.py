@@ -27,8 +27,9 @@ from .sequence import SequencePlan, plan_performance, plan_sequence
 from .naming import draw_codes, folder_numbers, frame_stem, sequence_seed, stable_key  # noqa: F401
 from .texture import albedo_resolution_mm, make_albedo
 
-#: Version of the raw-corpus layout written here (``schemas/raw_corpus.md``).
-RAW_CORPUS_VERSION = 1
+#: Version of the raw-corpus layout written here (``schemas/raw_corpus.md``); 2:
+#: ``.pts`` landmarks in the IBUG 1-based convention (version 1: 0-based).
+RAW_CORPUS_VERSION = 2
 #: Annotator noise of the manual landmarks at 1280 columns (px).
 ANNOTATOR_NOISE_PX = 1.0
 
