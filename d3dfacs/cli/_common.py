@@ -1,6 +1,8 @@
 """Arguments and helpers shared by the commands that take a STORE."""
 from __future__ import annotations
 
+import os
+
 from ..errors import ParameterError
 
 
@@ -72,8 +74,17 @@ def _s3_client_options(options: dict) -> dict:
 
 
 def open_store(args, mode: str = "r"):
-    from ..store import Store
-    return Store.open(args.store, storage_options=storage_options(args), mode=mode)
+    """The store the command names, as a reader (:func:`d3dfacs.open_store`).
+
+    A local path that is a file is refused here in one line: the store
+    layer would only say "Not a directory" about a file inside it.
+    """
+    from ..access import StoreReader
+    path = str(args.store)
+    if "://" not in path and os.path.isfile(path):
+        raise ParameterError(f"STORE {path}: is a file, not a store folder (a store is the "
+                             f"folder 'd3dfacs ingest' wrote)")
+    return StoreReader.open(args.store, storage_options=storage_options(args), mode=mode)
 
 
 def print_table(frame, fmt: str = "table") -> None:

@@ -5,7 +5,8 @@ import json
 
 import pandas as pd
 
-from ..errors import D3dfacsError
+
+from ..errors import D3dfacsError, ParameterError
 from ..names import DONE, FAILED, MISSING, STALE
 from .base import RAW_STEP, AggregateTransform, fingerprint
 from .runner import current_outputs, input_state
@@ -29,6 +30,7 @@ def status(store, steps: list[str] | None = None) -> pd.DataFrame:
 
     sequences = store.table("sequences")
     derived = current_outputs(store)
+    _check_steps(steps, derived)
     rows = []
     for name in available():
         transform = get_transform(name)
@@ -39,6 +41,19 @@ def status(store, steps: list[str] | None = None) -> pd.DataFrame:
                 rows.append(_state(store, transform, step, sequence, derived))
     return pd.DataFrame(rows, columns=["step", "sequence_id", "state", "detail",
                                        "fingerprint", "created_at"])
+
+
+def _check_steps(steps, derived) -> None:
+    """Refuse a step that is neither a transform nor a catalogued step, rather
+    than answer an empty table as if it were all done."""
+    from . import available, get_transform
+    known = set(available()) | set(derived["step"])
+    for name in available():
+        known.update(_catalogued_steps(get_transform(name), derived))
+    unknown = [s for s in steps or () if s not in known]
+    if unknown:
+        raise ParameterError(f"step {unknown[0]!r}: no such step in this store; steps: "
+                             f"{', '.join(sorted(known))}")
 
 
 def _catalogued_steps(transform, derived) -> list[str]:
