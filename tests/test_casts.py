@@ -68,3 +68,22 @@ def test_a_face_far_off_the_image_covers_nothing():
     faces = np.array([[0, 1, 2], [3, 4, 5]])
     face_index, _ = rasterise_faces(points, faces, (5, 5))
     assert set(np.unique(face_index)) == {-1, 0}
+
+
+def test_masked_resampling_of_non_finite_and_far_positions_is_uncovered():
+    """Step 4's path (a few sample points, each from its four neighbours)."""
+    from d3dfacs.registration.warp import MaskedResampler
+    mask = np.ones((8, 8), bool)
+    warp = np.array([[[np.nan, 1.0], [1e30, 1.0], [-1e30, 2.0], [2.5, 3.5]]], np.float32)
+    resampler = MaskedResampler(mask, warp)
+    assert resampler._points  # the gathering path, which casts positions to indices
+    np.testing.assert_array_equal(resampler.covered, [[False, False, False, True]])
+
+
+def test_gray_conversion_and_histogram_bins_clip_as_floats():
+    from d3dfacs.evaluation.dense import ErrorHistogram
+    from d3dfacs.registration.flow import to_gray_u8
+    gray = to_gray_u8(np.array([[np.nan, 0.5, 2.0, -1.0]]))
+    np.testing.assert_array_equal(gray, [[0, 128, 255, 0]])
+    histogram = ErrorHistogram().add(np.array([0.0, 1e30, np.inf]))
+    assert histogram.n == 2 and histogram.counts[-1] == 1 and histogram.counts[0] == 1

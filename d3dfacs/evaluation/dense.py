@@ -190,7 +190,8 @@ class ErrorHistogram:
         values = np.asarray(error_mm, np.float64)
         values = values[np.isfinite(values)]
         if values.size:
-            bins = np.minimum((values / self.bin_mm).astype(np.int64), len(self.counts) - 1)
+            # The last bin taken as a float, then cast: casting a huge error first is undefined.
+            bins = np.minimum(values / self.bin_mm, len(self.counts) - 1).astype(np.int64)
             self.counts += np.bincount(bins, minlength=len(self.counts))
             self.n += int(values.size)
             self.total_mm += float(values.sum())

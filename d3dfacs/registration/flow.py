@@ -42,7 +42,8 @@ def to_gray_u8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint8:
         return np.ascontiguousarray(image)
     if np.issubdtype(image.dtype, np.floating):
-        return np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
+        # NaN to 0 before the cast: clip keeps NaN, and its uint8 cast is undefined.
+        return np.clip(np.round(np.nan_to_num(image * 255.0)), 0, 255).astype(np.uint8)
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
@@ -129,8 +130,9 @@ def _covered_windows(mask: np.ndarray | None, window: int) -> np.ndarray | None:
 
 def _at(mask: np.ndarray, points: np.ndarray) -> np.ndarray:
     rows, cols = mask.shape
-    x = np.clip(np.round(points[:, 0]).astype(int), 0, cols - 1)
-    y = np.clip(np.round(points[:, 1]).astype(int), 0, rows - 1)
+    # Clipped as floats, then cast (a cast of a huge float is undefined).
+    x = np.clip(np.round(points[:, 0]), 0, cols - 1).astype(int)
+    y = np.clip(np.round(points[:, 1]), 0, rows - 1).astype(int)
     return mask[y, x]
 
 

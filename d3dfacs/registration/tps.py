@@ -290,7 +290,9 @@ def dense_tps_warp(src_pts: np.ndarray, dst_pts: np.ndarray, shape: tuple[int, i
     # Separable upsampling as two small matrix products per component.
     bending = np.stack([along_rows @ coarse[..., k] @ along_cols.T for k in range(2)], axis=-1)
     if exact_at_controls:
-        corners = np.floor(model.control_px).astype(np.int64)
+        # Clipped as floats first: a control point far off the image must
+        # not reach an undefined cast; -2 and max + 1 stay outside.
+        corners = np.floor(np.clip(model.control_px, -2.0, max(rows, cols) + 1.0)).astype(np.int64)
         near = (corners[:, None, :] + np.array([[0, 0], [1, 0], [0, 1], [1, 1]])).reshape(-1, 2)
         inside = ((near[:, 0] >= 0) & (near[:, 0] < cols)
                   & (near[:, 1] >= 0) & (near[:, 1] < rows))

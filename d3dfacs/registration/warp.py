@@ -362,8 +362,11 @@ class MaskedResampler:
         x, y = self.x.reshape(-1)[where], self.y.reshape(-1)[where]
         x0, y0 = np.floor(x), np.floor(y)
         fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
-        x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
         rows, cols = self.coverage.shape
+        # Off-image (or non-finite) positions become -2 as floats, then cast:
+        # casting NaN or a huge float is undefined; -2 is outside either way.
+        x0, y0 = (np.where(np.isfinite(v), np.clip(v, -2.0, n + 1.0), -2.0).astype(np.intp)
+                  for v, n in ((x0, cols), (y0, rows)))
         indices = np.empty((4, len(x)), np.intp)
         weights = np.empty((4, len(x)), np.float32)
         for k, (dx, dy, w) in enumerate(((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
