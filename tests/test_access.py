@@ -188,3 +188,29 @@ def test_readme_notebook_example_runs(pipeline_store, monkeypatch):
     assert z.dims == ("v", "u") and z.attrs["units"] == "mm"
     assert np.isnan(z.values).any() and np.isfinite(z.values).any()
     plt.close("all")
+
+
+def test_plain_xarray_decodes_3d_images_to_mm_with_nan_and_opens_every_prefix(pipeline_store):
+    """Plain ``xarray.open_zarr``, not our wrapper: the int16 3D image decodes
+    through its CF attributes (scale_factor, add_offset, _FillValue) to mm,
+    NaN exactly where the mask is False and equal to the store API's values
+    elsewhere; and every catalogued prefix of a sequence (a ``global_``
+    one included, whose template warp has its own frame axis) opens as one
+    Dataset. xarray picks float64: JSON attributes carry no float width."""
+    import warnings
+    import xarray as xr
+    store = pipeline_store
+    sequence = store.sequence(SEQUENCE)
+    zarr_path = str(Path(store.url) / "zarr")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = xr.open_zarr(zarr_path, group=sequence.prefixes["rasterise"], consolidated=False)
+        image3d = plain["image3d"].isel(frame=0).values
+        mask = plain["mask"].isel(frame=0).values
+        assert image3d.dtype.kind == "f"
+        np.testing.assert_array_equal(np.isnan(image3d).any(axis=-1), ~mask)
+        ours = sequence.stage("rasterise")["image3d"].isel(frame=0).values
+        np.testing.assert_allclose(image3d[mask], ours[mask], atol=1e-4)
+        for stage, prefix in sequence.prefixes.items():
+            xr.open_zarr(zarr_path, group=prefix, consolidated=False)  # raises on a clash
+    assert any(s.startswith("global:") for s in sequence.prefixes)

@@ -56,6 +56,7 @@ def test_fused_decoder_is_bit_identical_to_numpy(scale, offset):
     from d3dfacs.geometry.raster import from_fixed_point_int16
     stored = np.arange(-32768, 32768, dtype=np.int16).reshape(64, 512, 2)
     expected = (stored / scale + offset).astype(np.float32)
+    expected[stored == -32768] = 0.0  # the missing code (an uncovered pixel) reads 0 mm
     got = from_fixed_point_int16(stored[:, ::3], scale, offset)
     assert got.dtype == np.float32
     assert np.array_equal(got, expected[:, ::3])

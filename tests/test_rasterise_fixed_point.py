@@ -16,7 +16,8 @@ from d3dfacs.errors import ParameterError
 from d3dfacs.geometry.image3d import (check_image3d_range, fixed_point_offset_mm,
                                       image3d_error_bound_mm, mesh_to_image3d,
                                       mesh_to_image3d_fixed_point)
-from d3dfacs.geometry.raster import (FixedPointRangeError, fixed_point_fits, fixed_point_int16,
+from d3dfacs.geometry.raster import (FIXED_POINT_MISSING_CODE, FixedPointRangeError,
+                                     fixed_point_fits, fixed_point_int16,
                                      rasterise_fixed_point, uv_to_px)
 
 from test_image3d import face_surface, grid_faces, jittered_uvs
@@ -53,10 +54,13 @@ def brute_force(vertices, uvs, faces_v, faces_vt, shape, eps=1e-9):
 
 def float_path(vertices, uvs, faces_v, faces_vt, shape, precision_mm, offset_mm=0.0):
     """What Step 1 stored before the fused kernel: float image, range
-    check, then FixedPointArray's encoding."""
+    check, then FixedPointArray's encoding; uncovered pixels then take the
+    missing code (rasterise version 2)."""
     image = mesh_to_image3d(vertices, uvs, faces_v, faces_vt, shape)
     check_image3d_range(image.xyz_mm, precision_mm, offset_mm)
-    return image, fixed_point_int16(image.xyz_mm, offset_mm, 1.0 / precision_mm)
+    codes = fixed_point_int16(image.xyz_mm, offset_mm, 1.0 / precision_mm)
+    codes[~image.mask] = FIXED_POINT_MISSING_CODE
+    return image, codes
 
 
 def seamed_folded_mesh(seed=3, n_rows=9, n_cols=11):
@@ -93,8 +97,8 @@ def test_codes_match_a_brute_force_rasteriser_within_the_bound():
     np.testing.assert_array_equal(result.mask, mask)
     assert mask.any() and not mask.all()
     decoded = result.codes.astype(np.float64) * 0.01
-    assert np.abs(decoded - xyz).max() <= image3d_error_bound_mm(0.01)
-    assert not result.codes[~mask].any()
+    assert np.abs(decoded[mask] - xyz[mask]).max() <= image3d_error_bound_mm(0.01)
+    assert (result.codes[~mask] == FIXED_POINT_MISSING_CODE).all()  # the CF _FillValue
     assert (result.n_degenerate_faces, result.n_flipped_faces) == (n_degenerate, n_flipped)
     assert (n_degenerate, n_flipped) == (3, 3)
     assert result.coverage == mask.mean()
@@ -170,8 +174,7 @@ def test_unstorable_values_raise_as_the_range_check_does(bad):
 def test_a_scan_far_from_the_origin_is_stored_around_its_own_offset():
     """A scan 400 mm from the origin (a capture rig's frame) does not fit
     around 0, fits around the offset chosen from its data, and reads back
-    within the bound; uncovered pixels then hold the offset (0 mm is not
-    storable), and the mask says which they are."""
+    within the bound; uncovered pixels hold the missing code, as always."""
     shape = (40, 52)
     vertices, uvs, faces_v, faces_vt = seamed_folded_mesh()
     far = vertices + 400.0
@@ -186,7 +189,7 @@ def test_a_scan_far_from_the_origin_is_stored_around_its_own_offset():
     decoded = result.codes * np.float64(0.01) + offset
     assert np.abs(decoded[truth.mask] - truth.xyz_mm[truth.mask]).max() <= \
         image3d_error_bound_mm(0.01, float(np.abs(far).max()))
-    assert (result.codes[~truth.mask] == 0).all()
+    assert (result.codes[~truth.mask] == FIXED_POINT_MISSING_CODE).all()
     with pytest.raises(ParameterError, match="precision_mm"):
         mesh_to_image3d_fixed_point(vertices, uvs, faces_v, faces_vt, shape, 0.0)
 

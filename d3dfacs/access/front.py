@@ -155,9 +155,13 @@ def _lazy(array):
     data = da.from_zarr(array)
     attrs = array.attrs
     if "scale_factor" in attrs and np.dtype(array.dtype).kind == "i":
-        # FixedPointArray's arithmetic, so values equal the store API's.
+        # FixedPointArray's arithmetic, so values equal the store API's;
+        # the CF _FillValue (an uncovered pixel) is NaN, as xarray reads it.
         scale = 1.0 / float(attrs["scale_factor"])
-        data = (data / scale + float(attrs.get("add_offset", 0.0))).astype(np.float32)
+        decoded = (data / scale + float(attrs.get("add_offset", 0.0))).astype(np.float32)
+        if "_FillValue" in attrs:
+            decoded = da.where(data == int(attrs["_FillValue"]), np.float32(np.nan), decoded)
+        data = decoded
     return data
 
 
@@ -179,7 +183,7 @@ def _variable(name: str, array, n_frames: int):
     if dims and dims[0] == "frame" and array.shape[0] != n_frames:
         dims[0] = f"{name.replace('/', '_')}_frame"
     attrs = {k: v for k, v in cf_attrs(array.attrs.asdict()).items()
-             if k not in ("scale_factor", "add_offset") and _plain(v)}
+             if k not in ("scale_factor", "add_offset", "_FillValue") and _plain(v)}
     attrs["store_path"] = str(array.path)
     return xr.Variable(dims, _lazy(array), attrs)
 

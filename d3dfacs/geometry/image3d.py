@@ -19,7 +19,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..errors import ParameterError
-from .raster import (DEGENERATE_AREA_PX2, FIXED_POINT_MAX_CODE, fixed_point_fill,
+from .raster import (DEGENERATE_AREA_PX2, FIXED_POINT_MAX_CODE, FIXED_POINT_MISSING_CODE,
                      fixed_point_fits, fixed_point_int16, from_fixed_point_int16,
                      rasterise_fixed_point, rasterise_interpolate, uv_to_px)
 
@@ -176,9 +176,9 @@ class FixedPointImage3D:
     ----------
     codes : (rows, cols, 3) int16
         ``round((xyz_mm - offset_mm) / precision_mm)``, the stored values of
-        :func:`image3d_array_kwargs`; uncovered pixels hold the code of 0 mm
-        (of ``offset_mm`` when 0 mm is outside the range:
-        :func:`d3dfacs.geometry.raster.fixed_point_fill`).
+        :func:`image3d_array_kwargs`; uncovered pixels hold
+        :data:`~d3dfacs.geometry.raster.FIXED_POINT_MISSING_CODE`, the
+        arrays' CF ``_FillValue`` (plain xarray reads NaN there).
     mask, n_degenerate_faces, n_flipped_faces, coverage
         As in :class:`Image3D`.
     """
@@ -249,7 +249,7 @@ def mesh_to_image3d_fixed_point(vertices_mm: np.ndarray, uvs: np.ndarray, faces_
     covered = np.where(image.mask[..., None], image.xyz_mm, np.float32(offset_mm))
     check_image3d_range(covered, precision_mm, offset_mm, source=source)
     codes = fixed_point_int16(covered, offset_mm, 1.0 / precision_mm, source=source)
-    codes[~image.mask] = fixed_point_fill(offset_mm, 1.0 / precision_mm)
+    codes[~image.mask] = FIXED_POINT_MISSING_CODE
     return FixedPointImage3D(
         codes=codes, mask=image.mask,
         n_degenerate_faces=image.n_degenerate_faces, n_flipped_faces=image.n_flipped_faces,
@@ -500,8 +500,14 @@ def mask_array_kwargs(shape: tuple[int, ...] = (1024, 1280)) -> dict:
 
 
 def fixed_point_attrs(precision_mm: float, offset_mm: float = 0.0) -> dict:
-    """The CF attributes of an int16 fixed-point 3D image."""
-    return {"units": "mm", "scale_factor": float(precision_mm), "add_offset": float(offset_mm)}
+    """The CF attributes of an int16 fixed-point 3D image: value (mm) =
+    stored * ``scale_factor`` + ``add_offset``, and ``_FillValue`` the code of
+    an uncovered pixel, so that plain ``xarray.open_zarr`` decodes the codes
+    to mm with NaN where there is no surface. (xarray takes the decoded
+    float type from ``scale_factor``'s; JSON attributes carry no float
+    width, so it decodes to float64; d3dfacs' own readers give float32.)"""
+    return {"units": "mm", "scale_factor": float(precision_mm), "add_offset": float(offset_mm),
+            "_FillValue": FIXED_POINT_MISSING_CODE}
 
 
 def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
@@ -555,7 +561,7 @@ def encoding_candidates(shape: tuple[int, ...] = (1024, 1280),
     if precision_mm is not None:
         if not precision_mm > 0:
             raise ParameterError(f"precision_mm must be > 0 or None, got {precision_mm!r}")
-        fixed = dict(lossless, dtype=FIXED_POINT_DTYPE, fill_value=0,
+        fixed = dict(lossless, dtype=FIXED_POINT_DTYPE, fill_value=FIXED_POINT_MISSING_CODE,
                      attributes=fixed_point_attrs(precision_mm, offset_mm))
         out.update({
             "int16-lz4": dict(fixed, chunks=frame, filters=None, compressors=blosc("lz4", 2)),

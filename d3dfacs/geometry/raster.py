@@ -184,9 +184,12 @@ def _interpolate(face_index, barycentric, faces, attributes, fill, out):
 
 
 #: The largest code magnitude a fixed-point write stores. The range is
-#: symmetric, ``offset +- 32767 * step``: -32768 is never written, so that it
-#: stays free as a missing-value code.
+#: symmetric, ``offset +- 32767 * step``: -32768 is never a value's code.
 FIXED_POINT_MAX_CODE = 32767
+#: The code of "no value here" (a 3D image's uncovered pixels): the CF
+#: ``_FillValue`` of the stored arrays, so that plain xarray decodes it to
+#: NaN, and what :func:`from_fixed_point_int16` decodes to 0.0.
+FIXED_POINT_MISSING_CODE = -32768
 
 
 @numba.njit(cache=True, nogil=True)
@@ -267,7 +270,10 @@ def fixed_point_int16(values: np.ndarray, offset: float, scale: float, *,
 @numba.njit(cache=True, nogil=True)
 def _from_fixed_point(stored, scale, offset, out):
     for i in range(stored.shape[0]):
-        out[i] = np.float32(np.float64(stored[i]) / scale + offset)
+        if stored[i] == -32768:  # FIXED_POINT_MISSING_CODE: no surface here
+            out[i] = 0.0
+        else:
+            out[i] = np.float32(np.float64(stored[i]) / scale + offset)
 
 
 def from_fixed_point_int16(stored: np.ndarray, scale: float, offset: float) -> np.ndarray:
@@ -276,7 +282,9 @@ def from_fixed_point_int16(stored: np.ndarray, scale: float, offset: float) -> n
 
     Bit-identical to NumPy's ``(stored / scale + offset).astype(float32)``
     on an integer array with Python-float ``scale``/``offset`` (NumPy does
-    that arithmetic in float64), without its two float64 temporaries.
+    that arithmetic in float64), without its two float64 temporaries;
+    :data:`FIXED_POINT_MISSING_CODE` (an uncovered pixel) decodes to 0.0,
+    the value the reading API documents there.
 
     Parameters
     ----------
@@ -449,7 +457,7 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
     Returns
     -------
     codes : (height, width, 3) int16
-        Uncovered pixels hold :func:`fixed_point_fill`. A view of x, y, z planes
+        Uncovered pixels hold :data:`FIXED_POINT_MISSING_CODE`. A view of x, y, z planes
         (``codes.transpose(2, 0, 1)`` is C-contiguous), the order of the
         stored chunks (:func:`d3dfacs.geometry.image3d.image3d_array_kwargs`), so
         that zarr writes ``codes[None]`` as a whole chunk without a
@@ -478,22 +486,13 @@ def rasterise_fixed_point(points_px: np.ndarray, faces: np.ndarray, faces_xyz: n
         row = int(np.argmax(bad.any(axis=1)))
         raise fixed_point_range_error("xyz", [row], xyz[row][bad[row]][0], offset, scale)
     offset32, scale32 = np.float32(offset), np.float32(scale)
-    fill = fixed_point_fill(offset, scale)
+    fill = np.int16(FIXED_POINT_MISSING_CODE)
     planes = _reuse(None if codes is None else codes.transpose(2, 0, 1), (3, height, width),
                     np.int16, fill)
     mask = _reuse(mask, (height, width), np.bool_, False)
     n_ccw, n_cw = _rasterise_fixed_point(points_px, faces, faces_xyz, xyz, height, width,
                                          offset32, scale32, planes, mask)
     return planes.transpose(1, 2, 0), mask, int(n_ccw), int(n_cw)
-
-
-def fixed_point_fill(offset: float, scale: float) -> np.int16:
-    """The code of uncovered pixels: that of 0.0 mm, as :func:`fixed_point_int16`
-    makes it, or 0 (the offset itself) when 0.0 lies outside the range, as
-    it does for an array centred far from the origin (the mask, not the
-    fill, says which pixels are covered)."""
-    code = np.rint((np.float32(0.0) - np.float32(offset)) * np.float32(scale))
-    return np.int16(code) if abs(code) <= FIXED_POINT_MAX_CODE else np.int16(0)
 
 
 def fixed_point_fits(xyz: np.ndarray, offset: float, scale: float) -> bool:

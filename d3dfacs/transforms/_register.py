@@ -72,10 +72,17 @@ def _field_kwargs(shape, params):
                                        typesize=2, blocksize=1 << 20)]}
 
 
-def field_outputs(name: str = WARP_FIELD) -> tuple[OutputSpec, OutputSpec]:
-    """The compact warp: coarse nodes and the residual (``warp_codec``)."""
-    return (OutputSpec(name, "int16", ("frame", "node_v", "node_u", "xy"), "px", _field_kwargs),
-            OutputSpec(residual_name(name), "int16", ("frame", "xy", "v", "u"), "px",
+def field_outputs(name: str = WARP_FIELD, frame_dim: str = "frame"
+                  ) -> tuple[OutputSpec, OutputSpec]:
+    """The compact warp: coarse nodes and the residual (``warp_codec``).
+
+    ``frame_dim`` names the leading axis: an output beside the sequence's
+    per-frame arrays whose frames are others (the template's one warp)
+    needs its own name, or plain xarray finds two lengths for ``frame``.
+    """
+    return (OutputSpec(name, "int16", (frame_dim, "node_v", "node_u", "xy"), "px",
+                       _field_kwargs),
+            OutputSpec(residual_name(name), "int16", (frame_dim, "xy", "v", "u"), "px",
                        _field_kwargs))
 
 

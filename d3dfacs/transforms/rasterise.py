@@ -135,12 +135,11 @@ class Rasterise(Transform):
 
 
 TRANSFORM = Rasterise(
-    # Still version 1: image3d is now stored as planes with blosc-lz4
-    # (d3dfacs.geometry.image3d.DEFAULT_ENCODING, read faster by every view), but the
-    # stored values are unchanged (tested bit for bit) and zarr.json names
-    # the codecs, so outputs written before stay valid and nothing
-    # downstream recomputes.
-    name="rasterise", version="1",
+    # The planar blosc-lz4 layout (d3dfacs.geometry.image3d.DEFAULT_ENCODING)
+    # left version 1 as it was: values unchanged and zarr.json names the codecs.
+    # 2: an uncovered pixel stores the CF _FillValue code (-32768), not the
+    # code of 0 mm, so that plain xarray reads NaN there (values unchanged).
+    name="rasterise", version="2",
     description="UV-to-3D images: the 3D position of every covered UV pixel, in mm.",
     params=(Param("precision_mm", float, 0.01, minimum=0.0, maximum=1.0,
                   help="fixed-point step of the stored 3D image in mm "

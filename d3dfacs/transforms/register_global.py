@@ -154,7 +154,9 @@ class RegisterGlobal(Transform):
 
 
 TRANSFORM = RegisterGlobal(
-    name="register_global", version="5",
+    # 6: the template warp's leading axis is "template_frame" (1 long), not
+    # "frame", so that plain xarray opens a global_ prefix as one Dataset.
+    name="register_global", version="6",
     description="Warp every frame of every sequence into the template's UV frame.",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS,
@@ -170,7 +172,7 @@ TRANSFORM = RegisterGlobal(
     ),
     reads=(RAW_STEP, RASTERISE_STEP),
     writes=(
-        *field_outputs("template_warp_field"),
+        *field_outputs("template_warp_field", frame_dim="template_frame"),
         OutputSpec("folds", "int32", ("frame",), "pixels", whole_array_chunks),
         OutputSpec("neutral_index", "int32", ("one",), "", whole_array_chunks),
     ),
