@@ -23,7 +23,9 @@ _FREE_TEXT = {
     "fraction of pixels": "1",
     "grey level in [0, 1]": "1",
     "sRGB 8-bit": "1",
-    "mm (translation)": "mm",  # 4x4 pose: translation in mm, rotation dimensionless
+    # A 4x4 pose mixes a dimensionless rotation with a translation in mm: no
+    # one unit fits, so "1", and the description says which entries are mm.
+    "mm (translation)": "1",
 }
 CF_UNITS = frozenset({"mm", "mm2", "m", "s", "1", "px", "px s-1", "mm s-1"})
 

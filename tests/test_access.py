@@ -214,3 +214,19 @@ def test_plain_xarray_decodes_3d_images_to_mm_with_nan_and_opens_every_prefix(pi
         for stage, prefix in sequence.prefixes.items():
             xr.open_zarr(zarr_path, group=prefix, consolidated=False)  # raises on a clash
     assert any(s.startswith("global:") for s in sequence.prefixes)
+
+
+def test_pose_and_model_parameters_carry_their_own_units(pipeline_store):
+    """A 4x4 pose has no single unit (rotation dimensionless, translation
+    mm): '1' with a description saying so; b_X are mm (coordinates along
+    orthonormal components of mm shapes); b_I are colour levels, '1'."""
+    from d3dfacs.units import cf_units
+    assert cf_units("mm (translation)")[0] == "1"
+    sequence = pipeline_store.sequence(SEQUENCE)
+    procrustes = sequence.stage(next(s for s in sequence.stages if s.startswith("procrustes:")))
+    pose = procrustes["pose"]
+    assert pose.attrs["units"] == "1" and "translation column in mm" in pose.attrs["description"]
+    model = sequence.stage(next(s for s in sequence.stages if s.startswith("model:")))
+    assert model["b_shape"].attrs["units"] == "mm"
+    if "b_texture" in model:
+        assert model["b_texture"].attrs["units"] == "1"

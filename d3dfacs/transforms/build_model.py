@@ -153,7 +153,10 @@ TRANSFORM = BuildModel(
               help="with texture_source=uv: rows of the texture model's UV image"),
     ),
     writes=(
-        OutputSpec("b_shape", "float32", ("frame", "component"), "", whole_array_chunks),
-        OutputSpec("b_texture", "float32", ("frame", "texture_component"), "", whole_array_chunks),
+        # b_X are coordinates along orthonormal components of shapes in mm, so mm;
+        # b_I along components of 8-bit colour levels, dimensionless.
+        OutputSpec("b_shape", "float32", ("frame", "component"), "mm", whole_array_chunks),
+        OutputSpec("b_texture", "float32", ("frame", "texture_component"),
+                   "8-bit colour levels", whole_array_chunks),
     ),
     extra={"order": 9, "step_prefix": MODEL_PREFIX})

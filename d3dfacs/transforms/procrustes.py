@@ -78,7 +78,9 @@ TRANSFORM = Procrustes(
     ),
     writes=(
         OutputSpec("vertices_mm", "float32", ("frame", "vertex", "xyz"), "mm", frame_block_chunks),
-        OutputSpec("pose", "float64", ("frame", "row", "col"), "mm (translation)", whole_array_chunks),
+        OutputSpec("pose", "float64", ("frame", "row", "col"),
+                   "4x4 rigid pose: rotation dimensionless, translation column in mm",
+                   whole_array_chunks),
         OutputSpec("rms_before_mm", "float64", ("frame",), "mm", whole_array_chunks),
         OutputSpec("rms_after_mm", "float64", ("frame",), "mm", whole_array_chunks),
         OutputSpec("faces", "int32", ("face", "corner"), "", whole_array_chunks),
