@@ -119,7 +119,9 @@ def test_tensorstore_reads_texture_3d_image_and_mesh_with_the_same_values(pipeli
         if label == "image3d":
             attrs = zarr_json(store, path)["attributes"]
             assert values.dtype == np.int16
+            missing = values == attrs["_FillValue"]  # an uncovered pixel: the store reads 0 mm
             values = (values * attrs["scale_factor"] + attrs["add_offset"]).astype(np.float32)
+            values[missing] = 0.0
             # CF decoding by tensorstore's reader equals the store's, to within 1 float32 ulp.
             np.testing.assert_array_max_ulp(values, expected, maxulp=1)
         else:
