@@ -9,7 +9,7 @@ from d3dfacs.cli import main
 from d3dfacs.evaluation.dense import canonical_image, dense_error_map
 from d3dfacs.evaluation.groundtruth_steps import best_method, groundtruth_steps, step6_table
 from d3dfacs.evaluation.sources import frame_canonical_mesh, step_outputs
-from d3dfacs.model.linear import model_texture_image, uv_texture_samples
+from d3dfacs.model.texture import model_texture_image, uv_texture_samples
 from d3dfacs.registration.track import register_to_template
 from d3dfacs.synth.correspondence import REFERENCE, anatomical_params
 from d3dfacs.synth.face import LANDMARK_NAMES, landmark_params, make_subject

@@ -9,9 +9,9 @@ import trimesh
 import zarr
 
 from d3dfacs.errors import FacsParseError, ParameterError, StoreError
-from d3dfacs.model.linear import (build_model, export_textured_obj, learn_au_displacements,
-                                  list_models, load_model, parameterise_sequence,
-                                  resynthesis_report, resynthesise, save_model)
+from d3dfacs.model import (build_model, export_textured_obj, learn_au_displacements,
+                           list_models, load_model, parameterise_sequence,
+                           resynthesis_report, resynthesise, save_model)
 from d3dfacs.model.figures import plot_variance_explained, render_mesh, render_modes
 
 COMBOS = ["26", "2", "12", "25", "12+25", "2+26", "25+26", "2+12+25", "12+26", "2+25"]

@@ -7,7 +7,7 @@ import trimesh
 
 from d3dfacs.cli import main
 from d3dfacs.geometry.image3d import mesh_to_image3d, sample_image3d
-from d3dfacs.model.linear import resynthesis_report
+from d3dfacs.model.resynthesis import resynthesis_report
 from d3dfacs.geometry.procrustes import rotation_angle_deg
 from d3dfacs.store import Store
 from d3dfacs.transforms import run

@@ -246,7 +246,7 @@ def test_export_textured_obj_failing_midway_replaces_none_of_its_files(tmp_path,
     import numpy as np
 
     from d3dfacs.errors import ParameterError
-    from d3dfacs.model.linear import export_textured_obj
+    from d3dfacs.model.export import export_textured_obj
     mesh = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     faces, uv = np.array([[0, 1, 2]]), np.array([[0, 0], [1, 0], [0, 1]], float)
     out = tmp_path / "face.obj"

@@ -16,7 +16,7 @@ import pandas as pd
 from ..store.schema import peak_position
 from ..errors import ParameterError
 from ..runtime.outdir import check_out, staged_out
-from ..model.linear import checkerboard
+from ..model.export import checkerboard
 from ..registration.warp import resample
 from ..transforms.base import AGGREGATE_ID
 from ..names import (DEFAULT_METHOD, DONE, MODEL_PREFIX, global_step, meshes_step, model_step,

@@ -26,7 +26,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ParameterError
-from ..model.linear import MorphableModel, build_model
+from ..model.build import build_model
+from ..model.morphable import MorphableModel
 
 QUALITY_COLUMNS = ["n_components", "compactness", "generalisation_mm",
                    "generalisation_std_mm", "specificity_mm", "specificity_std_mm",

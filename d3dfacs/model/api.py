@@ -9,7 +9,9 @@ import pandas as pd
 from ..errors import ParameterError
 from ..runtime.outdir import check_files, check_out, staged_out
 from ..names import AGGREGATE_ID, DONE, MODEL_PREFIX, model_step, procrustes_step
-from .linear import MorphableModel, load_model, resynthesis_report, resynthesise
+from .morphable import MorphableModel
+from .resynthesis import resynthesis_report, resynthesise
+from .storage import load_model
 
 
 def open_model(store, name: str) -> "MorphableModel":
@@ -116,7 +118,8 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
         is False when ``texture="model"`` fell back to the checkerboard (the
         model has no UV texture model).
     """
-    from .linear import export_textured_obj, model_texture_image, textured_obj_paths
+    from .export import export_textured_obj, textured_obj_paths
+    from .texture import model_texture_image
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
     check_files(list(textured_obj_paths(out_path).values()), overwrite=overwrite)

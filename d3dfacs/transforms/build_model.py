@@ -22,8 +22,10 @@ import numpy as np
 
 from ..store.schema import peak_position
 from ..errors import ParameterError
-from ..model.linear import (build_model, learn_au_displacements, load_model, save_model,
-                            texture_region, texture_size, uv_texture_samples)
+from ..model.au_basis import learn_au_displacements
+from ..model.build import build_model
+from ..model.storage import load_model, save_model
+from ..model.texture import texture_region, texture_size, uv_texture_samples
 from ..geometry.pca import concatenated_blocks
 from ..model.api import open_model  # noqa: F401 (re-exported: its old home)
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
