@@ -182,8 +182,10 @@ def test_streaming_gpa_equals_in_memory(corpus, tmp_path):
 
 
 def test_bad_input_raises_parameter_error():
-    with pytest.raises(ParameterError, match="n_vertices, 3"):
-        align_rigid(np.zeros((10, 2)), np.zeros((10, 2)))
+    with pytest.raises(ParameterError, match="n_points, 2 or 3"):  # 2D and 3D only
+        align_rigid(np.zeros((10, 4)), np.zeros((10, 4)))
+    with pytest.raises(ParameterError, match="n_points, 3\)"):  # GPA: meshes only
+        generalised_procrustes(np.zeros((2, 10, 2)))
     with pytest.raises(ParameterError, match="weights"):
         align_rigid(np.ones((10, 3)), np.ones((10, 3)), weights=np.ones(9))
     with pytest.raises(ParameterError, match="at least one frame"):

@@ -19,6 +19,8 @@ import pandas as pd
 from ..store.schema import peak_position
 from ..errors import FacsParseError, ParameterError, SchemaError
 from ..facs import as_combo
+from ..geometry.pca import dense_pca
+from ..geometry.procrustes import align_rigid
 from ..names import PAPER_METHODS, STEP2_METHODS
 from .sources import PAPER_ROWS, frame_numbers
 
@@ -36,7 +38,8 @@ REFERENCE_LABELS: dict[str, str] = {IDENTITY: "no registration (reference)",
 
 
 def fit_similarity(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Least-squares 2D similarity taking ``source`` to ``target`` (Umeyama 1991).
+    """Least-squares 2D similarity taking ``source`` to ``target`` (Umeyama 1991),
+    as a matrix: :func:`d3dfacs.geometry.procrustes.align_rigid` with scale.
 
     Parameters
     ----------
@@ -46,16 +49,8 @@ def fit_similarity(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     -------
     (2, 3) float64 ``[s R | t]`` with ``target ~ source @ (s R).T + t``.
     """
-    source = np.asarray(source, np.float64)
-    target = np.asarray(target, np.float64)
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
-    a, b = source - mu_s, target - mu_t
-    u, sing, vt = np.linalg.svd(b.T @ a / len(a))
-    d = np.diag([1.0, np.sign(np.linalg.det(u @ vt))])
-    rotation = u @ d @ vt
-    scale = float(np.trace(np.diag(sing) @ d) / max(a.var(axis=0).sum(), 1e-12))
-    linear = scale * rotation
-    return np.hstack([linear, (mu_t - mu_s @ linear.T)[:, None]])
+    R, t, s = align_rigid(source, target, scaling=True)
+    return np.hstack([s * R, t[:, None]])
 
 
 def apply_similarity(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -318,10 +313,11 @@ def difficulty_measures(truth_px: np.ndarray, annotated: np.ndarray, neutral: in
     share = np.nan
     if len(annotated) >= 2:
         train = aligned[np.asarray(annotated, int)]
-        mean = train.mean(axis=0)
-        basis, sing, _ = np.linalg.svd((train - mean).T, full_matrices=False)
-        basis = basis[:, sing > 1e-9 * max(sing.max(), 1e-12)]
-        centred = aligned - mean
+        pca = dense_pca(train)
+        # Axes with a singular value above 1e-9 of the largest (variance 1e-18).
+        strong = pca.eigenvalues > 1e-18 * max(pca.eigenvalues.max(initial=0.0), 1e-24)
+        basis = pca.components[strong].T
+        centred = aligned - pca.mean
         residual = centred - (centred @ basis) @ basis.T
         total = float((centred ** 2).sum())
         share = float((residual ** 2).sum() / total) if total > 0 else 0.0

@@ -25,8 +25,10 @@ except ``"gram"``, which also holds the ``n x n`` Gram matrix.
     :class:`sklearn.decomposition.IncrementalPCA` fed by ``partial_fit``
     (Ross et al. 2008); one pass, but an SVD of ``(k + b) x d`` per block.
 
-``benchmarks/bench_model.py`` measures them against each other and against
-an in-memory ``numpy.linalg.svd``.
+:func:`dense_pca` is the exact in-memory path (an SVD), with the same
+result type and conventions; ``benchmarks/bench_model.py`` measures the
+streaming methods against each other and against an in-memory
+``numpy.linalg.svd``.
 """
 from __future__ import annotations
 
@@ -394,15 +396,30 @@ def streaming_pca(blocks, *, n_components: int | None = None,
                    variance_kept, dtype)
 
 
-def dense_pca(x: np.ndarray, *, n_components: int | None = None) -> PCAResult:
-    """Reference PCA of an in-memory matrix by ``numpy.linalg.svd``.
+def dense_pca(x: np.ndarray, *, n_components: int | None = None,
+              variance_kept: float | None = None) -> PCAResult:
+    """Exact PCA of an in-memory matrix by ``numpy.linalg.svd``.
+
+    The in-memory path of the package's one PCA (the AAM's shape,
+    appearance and combined models; the evaluation's leave-one-out models;
+    the reference :func:`streaming_pca` is measured against): same
+    :class:`PCAResult`, same sign convention and component selection.
 
     Parameters
     ----------
     x : (n_samples, ...) float array
         Flattened to ``(n_samples, d)``; copied to float64.
     n_components : int, optional
+        Components to keep.
+    variance_kept : float in (0, 1], optional
+        Keep the fewest components explaining this share of the variance
+        (used when ``n_components`` is None). With neither, every component
+        above rounding is kept.
     """
+    if n_components is not None and int(n_components) < 1:
+        raise ParameterError(f"n_components must be >= 1, got {n_components}")
+    if variance_kept is not None and not 0 < variance_kept <= 1:
+        raise ParameterError(f"variance_kept must be in (0, 1], got {variance_kept}")
     x = np.asarray(x, dtype=np.float64)
     x = x.reshape(x.shape[0], -1)
     n = x.shape[0]
@@ -413,4 +430,6 @@ def dense_pca(x: np.ndarray, *, n_components: int | None = None) -> PCAResult:
     _, s, vt = np.linalg.svd(xc, full_matrices=False)
     eig = s ** 2 / (n - 1)
     total = float(np.einsum("ij,ij->", xc, xc)) / (n - 1)
-    return _finish(mean, vt, eig, total, n, "dense", n_components, None, np.float64)
+    return _finish(mean, vt, eig, total, n, "dense",
+                   None if n_components is None else int(n_components), variance_kept,
+                   np.float64)

@@ -27,10 +27,12 @@ __all__ = ["align_rigid", "align_batch", "pose_matrix", "apply_pose", "remove_po
            "rotation_angle_deg", "vertex_residual_mm"]
 
 
-def _check_points(name: str, points: np.ndarray) -> np.ndarray:
+def _check_points(name: str, points: np.ndarray, dims: tuple[int, ...] = (3,)) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
-    if points.ndim < 2 or points.shape[-1] != 3:
-        raise ParameterError(f"{name} must have shape (..., n_vertices, 3), got {points.shape}")
+    if points.ndim < 2 or points.shape[-1] not in dims:
+        wanted = " or ".join(map(str, dims))
+        raise ParameterError(f"{name} must have shape (..., n_points, {wanted}), got "
+                             f"{points.shape}")
     return points
 
 
@@ -46,39 +48,44 @@ def _normalised_weights(weights, n: int) -> np.ndarray | None:
 
 
 def align_batch(source: np.ndarray, target: np.ndarray, *, scaling: bool = False,
-                weights: np.ndarray | None = None
+                weights: np.ndarray | None = None, reflection: bool = False
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Best rotation (and scale) taking each source frame onto the target.
 
-    Umeyama's closed form (IEEE PAMI 13(4), 1991): the rotation comes from
-    the SVD of the 3x3 cross-covariance, with the smallest singular value's
-    sign flipped when needed so that no reflection is ever returned.
+    The one similarity (Procrustes) fit of the package, for 2D landmarks
+    and 3D meshes alike. Umeyama's closed form (IEEE PAMI 13(4), 1991): the
+    rotation comes from the SVD of the ``D x D`` cross-covariance, with the
+    smallest singular value's sign flipped when needed so that no
+    reflection is returned (unless ``reflection``).
 
     Parameters
     ----------
-    source : (frames, n, 3) or (n, 3) float array, mm
-    target : (n, 3) or (frames, n, 3) float array, mm
+    source : (frames, n, D) or (n, D) float array, D = 2 or 3 (px or mm)
+    target : (n, D) or (frames, n, D) float array
     scaling : bool
         Also fit an isotropic scale (similarity transform).
     weights : (n,) float array, optional
-        Non-negative per-vertex weights (for example to down-weight the
+        Non-negative per-point weights (for example to down-weight the
         neck or the hair line).
+    reflection : bool
+        Allow an improper orthogonal matrix (``det R = -1``) where it fits
+        better; by default ``R`` is always a rotation.
 
     Returns
     -------
-    R : (frames, 3, 3) float64
-    t : (frames, 3) float64, mm
+    R : (frames, D, D) float64
+    t : (frames, D) float64
     s : (frames,) float64
         Such that ``target ~ s * source @ R.T + t`` for every frame; ``s`` is 1
-        unless ``scaling``.
+        unless ``scaling`` (0 for a source with all points equal).
     """
-    source = _check_points("source", source)
-    target = _check_points("target", target)
+    source = _check_points("source", source, (2, 3))
+    target = _check_points("target", target, (source.shape[-1],))
     if source.ndim == 2:
         source = source[None]
     n = source.shape[-2]
     if target.shape[-2] != n:
-        raise ParameterError(f"source has {n} vertices but target has {target.shape[-2]}")
+        raise ParameterError(f"source has {n} points but target has {target.shape[-2]}")
     if target.ndim == 2:
         target = target[None]
     if target.shape[0] not in (1, source.shape[0]):
@@ -99,10 +106,11 @@ def align_batch(source: np.ndarray, target: np.ndarray, *, scaling: bool = False
     if w is None:
         cov /= n
     u, sigma, vt = np.linalg.svd(cov)
-    sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
-    sign[sign == 0] = 1.0
     d = np.ones_like(sigma)
-    d[:, 2] = sign
+    if not reflection:
+        sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+        sign[sign == 0] = 1.0
+        d[:, -1] = sign
     rotation = np.einsum("fij,fj,fjk->fik", u, d, vt)
     if scaling:
         var_s = np.einsum("fni,fni->f", wsrc, src)
@@ -116,22 +124,25 @@ def align_batch(source: np.ndarray, target: np.ndarray, *, scaling: bool = False
 
 
 def align_rigid(source: np.ndarray, target: np.ndarray, *, scaling: bool = False,
-                weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                weights: np.ndarray | None = None, reflection: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, float]:
     """Best rigid (or similarity) transform of one point set onto another.
 
     Parameters
     ----------
-    source, target : (n, 3) float arrays, mm
+    source, target : (n, D) float arrays, D = 2 or 3 (px or mm)
         Corresponding points.
     scaling : bool
         Also fit an isotropic scale.
     weights : (n,) float array, optional
+    reflection : bool
+        Allow a reflection (see :func:`align_batch`).
 
     Returns
     -------
-    R : (3, 3) float64
-        A proper rotation (``det R = +1``; never a reflection).
-    t : (3,) float64, mm
+    R : (D, D) float64
+        A proper rotation (``det R = +1``) unless ``reflection``.
+    t : (D,) float64
     s : float
         Such that ``target ~ s * source @ R.T + t``.
 
@@ -143,12 +154,13 @@ def align_rigid(source: np.ndarray, target: np.ndarray, *, scaling: bool = False
     >>> np.round(t, 6).tolist(), round(s, 6)
     ([1.0, 2.0, 3.0], 1.0)
     """
-    source = _check_points("source", source)
-    target = _check_points("target", target)
+    source = _check_points("source", source, (2, 3))
+    target = _check_points("target", target, (source.shape[-1],))
     if source.ndim != 2 or target.shape != source.shape:
-        raise ParameterError(f"source and target must both be (n, 3); got {source.shape} "
-                             f"and {target.shape}")
-    R, t, s = align_batch(source, target, scaling=scaling, weights=weights)
+        raise ParameterError(f"source and target must both be (n, {source.shape[-1]}); got "
+                             f"{source.shape} and {target.shape}")
+    R, t, s = align_batch(source, target, scaling=scaling, weights=weights,
+                          reflection=reflection)
     return R[0], t[0], float(s[0])
 
 

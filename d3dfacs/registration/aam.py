@@ -39,6 +39,8 @@ from scipy.optimize import least_squares
 from scipy.spatial import Delaunay
 
 from ..errors import ParameterError
+from ..geometry.pca import dense_pca
+from ..geometry.procrustes import align_rigid
 from ..geometry.raster import rasterise_faces
 
 _MARGIN_PX = 2.0
@@ -308,15 +310,12 @@ def _similarity_to(source: np.ndarray, target: np.ndarray):
     """Least-squares similarity ``target ~ a x - b y + t`` of centred ``source``.
 
     Returns ``(pose (a, b, tx, ty), scale)`` where the source is centred on
-    its own centroid first.
+    its own centroid first (so ``(tx, ty)`` is the target's centroid).
+    The fit is :func:`d3dfacs.geometry.procrustes.align_rigid` (no reflection).
     """
-    src = source - source.mean(axis=0)
-    tgt_c = target.mean(axis=0)
-    tgt = target - tgt_c
-    denom = float(np.sum(src ** 2))
-    a = float(np.sum(src * tgt)) / denom
-    b = float(np.sum(src[:, 0] * tgt[:, 1] - src[:, 1] * tgt[:, 0])) / denom
-    return np.array([a, b, tgt_c[0], tgt_c[1]]), float(np.hypot(a, b))
+    R, _, scale = align_rigid(source, target, scaling=True)
+    centre = np.asarray(target, np.float64).mean(axis=0)
+    return np.array([scale * R[0, 0], scale * R[1, 0], centre[0], centre[1]]), scale
 
 
 def _apply_pose(pose: np.ndarray, centred: np.ndarray) -> np.ndarray:
@@ -367,24 +366,25 @@ def procrustes_align(shapes: np.ndarray, iterations: int = 20) -> tuple[np.ndarr
 
 # --- building ---------------------------------------------------------------
 
-def _pca(data: np.ndarray, keep: float, max_modes: int | None = None):
-    """PCA of (n_samples, n_features) rows; keeps ``keep`` of the variance."""
-    centred = data - data.mean(axis=0)
+def _pca(data: np.ndarray, keep: float):
+    """PCA of (n_samples, n_features) rows by :func:`d3dfacs.geometry.pca.dense_pca`,
+    keeping ``keep`` of the variance: ``(modes (n_features, k), variances (k,))``.
+
+    No modes when there is no variance (fewer than 2 samples, or a total
+    variance below ``1e-12`` of the data's squared scale); at most ``n - 1``
+    modes, none below ``1e-12`` of the total (rounding, not data).
+    """
     n = data.shape[0]
+    empty = np.zeros((data.shape[1], 0)), np.zeros(0)
     if n < 2:
-        return np.zeros((data.shape[1], 0)), np.zeros(0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=False)
-    variances = s ** 2 / (n - 1)
-    total = variances.sum()
+        return empty
+    pca = dense_pca(data, variance_kept=min(keep, 1.0))
+    total = pca.total_variance
     if total <= 1e-12 * max(1.0, np.abs(data).max()) ** 2:
-        return np.zeros((data.shape[1], 0)), np.zeros(0)
-    k = int(np.searchsorted(np.cumsum(variances) / total, min(keep, 1.0) - 1e-12) + 1)
-    k = min(k, n - 1, len(variances))
-    if max_modes is not None:
-        k = min(k, max_modes)
-    k = max(k, 0)
-    keep_idx = variances[:k] > 1e-12 * total
-    return vt[:k][keep_idx].T, variances[:k][keep_idx]
+        return empty
+    k = min(pca.n_components, n - 1)
+    kept = pca.eigenvalues[:k] > 1e-12 * total
+    return pca.components[:k][kept].T, pca.eigenvalues[:k][kept]
 
 
 def build_aam(images, landmarks, *, shape_variance: float = 0.98,

@@ -25,7 +25,7 @@ class AamDense(Transform):
 
 
 TRANSFORM = AamDense(
-    name="aam_dense", version="2",
+    name="aam_dense", version="3",  # 3: the AAM's PCA and similarity fit are geometry's (issue 24)
     description="AAM landmarks constraining a dense, occlusion-aware, fold-free flow "
                 "to the neutral frame.",
     params=NEUTRAL_PARAMS + AAM_PARAMS + (

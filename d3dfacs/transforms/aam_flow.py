@@ -23,7 +23,7 @@ class AamFlow(Transform):
 
 
 TRANSFORM = AamFlow(
-    name="aam_flow", version="4",
+    name="aam_flow", version="5",  # 5: the AAM's PCA and similarity fit are geometry's (issue 24)
     description="AAM+TPS refined by a non-drifting residual flow to the neutral frame.",
     params=NEUTRAL_PARAMS + AAM_PARAMS + (
         Param("flow_smooth_px", float, 6.0, minimum=0.0, help="smoothing of the residual flow, px"),

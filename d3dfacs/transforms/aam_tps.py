@@ -37,7 +37,7 @@ class AamTps(Transform):
 
 
 TRANSFORM = AamTps(
-    name="aam_tps", version="3",
+    name="aam_tps", version="4",  # 4: the AAM's PCA and similarity fit are geometry's (issue 24)
     description="Track 47 landmarks with a per-sequence AAM, warp densely by TPS.",
     params=NEUTRAL_PARAMS + AAM_PARAMS + (CACHE_VIEWS,), reads=(RAW_STEP, RASTERISE_STEP),
     writes=registration_outputs(),
