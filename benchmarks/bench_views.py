@@ -235,11 +235,10 @@ def _view_stages(store, prefixes) -> None:
         resamplers = [MaskedResampler(m, p) for m, p in zip(masks, planes)]
         codes = [read_frame(sources["image3d"].array, f) for f in frames]
         coded = [r.inside(c) for r, c in zip(resamplers, codes)]
-        scale = np.float32(sources["image3d"].attrs["scale_factor"])
 
-        def to_mm(i):
+        def to_mm(i):  # as the view decodes: FixedPointArray.decode into the covered box
             out = np.zeros(resamplers[i].covered.shape + (3,), np.float32)
-            np.multiply(coded[i], scale, out=out[resamplers[i].box])
+            sources["image3d"].decode(coded[i], out=out, box=resamplers[i].box)
 
         stages = {
             # a Step-2 view decodes the warp, register_global its displacement

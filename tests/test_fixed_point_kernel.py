@@ -60,3 +60,27 @@ def test_fused_decoder_is_bit_identical_to_numpy(scale, offset):
     assert got.dtype == np.float32
     assert np.array_equal(got, expected[:, ::3])
     assert np.array_equal(from_fixed_point_int16(stored, scale, offset), expected)
+
+
+@pytest.mark.parametrize("scale, offset", [(100.0, 0.0), (1 / 0.003, -7.5)])
+def test_decoder_into_a_box_of_a_frame_is_bit_identical_and_leaves_the_rest(scale, offset):
+    """The views' path: codes decoded straight into a covered box of a frame."""
+    from d3dfacs.errors import ParameterError
+    from d3dfacs.geometry.raster import from_fixed_point_int16
+    rng = np.random.default_rng(0)
+    codes = rng.integers(-32768, 32768, size=(37, 51, 3)).astype(np.int16)
+    frame = np.full((64, 80, 3), -1.0, np.float32)
+    box = (slice(10, 47), slice(20, 71))
+    assert from_fixed_point_int16(codes, scale, offset, out=frame, box=box) is frame
+    assert np.array_equal(frame[box], (codes / scale + offset).astype(np.float32))
+    outside = np.ones(frame.shape[:2], bool)
+    outside[box] = False
+    assert (frame[outside] == -1.0).all()
+    plane = np.zeros((64, 80), np.float32)  # a 2D frame, the box at its corner
+    from_fixed_point_int16(codes[..., 0], scale, offset, out=plane, box=(slice(27, None),
+                                                                           slice(None, 51)))
+    assert np.array_equal(plane[27:, :51], (codes[..., 0] / scale + offset).astype(np.float32))
+    with pytest.raises(ParameterError, match="does not fit"):
+        from_fixed_point_int16(codes, scale, offset, out=frame, box=(slice(0, 5), box[1]))
+    with pytest.raises(ParameterError, match="C-contiguous"):
+        from_fixed_point_int16(codes, scale, offset, out=frame[:, ::2])

@@ -363,3 +363,24 @@ def test_codec_refuses_displacements_without_an_int16_code():
     assert "\n" not in str(error.value) and "+-2047.94 px" in str(error.value)
     with pytest.raises(FixedPointRangeError, match=r"residual\[0, 1\] = nan"):
         wc._codes(np.array([[0.0, np.nan]], np.float32), wc.DEFAULT_STEP_PX, "residual")
+
+
+def test_image3d_view_is_the_stored_codes_decoder_bit_for_bit(views_store):
+    """The view decodes its resampled codes by the one fixed-point decoder:
+    what reading those codes from a stored int16 array returns (NumPy's float64
+    arithmetic, the oracle), 0 where not covered."""
+    from d3dfacs.registration.warp import MaskedResampler
+    from d3dfacs.store.chunk_read import read_frame
+    from d3dfacs.transforms.views import renderings
+    views = renderings(views_store, _prefixes(views_store, "aam_tps")[0])
+    source = views._sources()["image3d"]
+    scale = 1.0 / float(source.attrs["scale_factor"])
+    offset = float(source.attrs.get("add_offset", 0.0))
+    for index in range(views.n_frames):
+        resampler = MaskedResampler(read_frame(views._sources()["mask"], index),
+                                    views.planes(index))
+        codes = resampler(read_frame(source.array, index))
+        assert codes.dtype.kind == "i"
+        expected = np.where(resampler.covered[..., None],
+                            (codes / scale + offset).astype(np.float32), np.float32(0))
+        np.testing.assert_array_equal(views.frame(index, "image3d"), expected)

@@ -600,13 +600,21 @@ class FixedPointArray:
     def __len__(self) -> int:
         return self.shape[0]
 
-    def decode(self, stored: np.ndarray) -> np.ndarray:
+    def decode(self, stored: np.ndarray, *, out: np.ndarray | None = None,
+               box=None) -> np.ndarray:
+        """float32 mm of integer codes ``stored`` (any shape): a new array, or
+        written into ``out[box]`` of a C-contiguous float32 frame (see
+        :func:`d3dfacs.geometry.raster.from_fixed_point_int16`)."""
         stored = np.asarray(stored)
         if stored.dtype.kind not in "iu":
-            return (stored / self.scale + self.offset).astype(np.float32)
+            decoded = (stored / self.scale + self.offset).astype(np.float32)
+            if out is None:
+                return decoded
+            out[box if box is not None else ...] = decoded
+            return out
         # float32(stored / scale + offset) in float64, fused into one pass
         # (d3dfacs.geometry.raster.from_fixed_point_int16: bit-identical, ~30x faster).
-        return from_fixed_point_int16(stored, self.scale, self.offset)
+        return from_fixed_point_int16(stored, self.scale, self.offset, out=out, box=box)
 
     def encode(self, xyz_mm) -> np.ndarray:
         """The int16 codes of ``xyz_mm`` (float32 arithmetic, as NumPy's; fused

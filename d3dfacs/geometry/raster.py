@@ -265,31 +265,69 @@ def fixed_point_int16(values: np.ndarray, offset: float, scale: float, *,
 
 
 @numba.njit(cache=True, nogil=True)
-def _from_fixed_point(stored, scale, offset, out):
+def _from_fixed_point(stored, scale, offset, out, row0, col0):
+    """``out[row0 + i, col0 + j] = float32(stored[i, j] / scale + offset)``
+    (float64 arithmetic); each row a contiguous slice, so the loop vectorises."""
+    n = stored.shape[1]
     for i in range(stored.shape[0]):
-        out[i] = np.float32(np.float64(stored[i]) / scale + offset)
+        row = out[row0 + i, col0:col0 + n]
+        src = stored[i]
+        for j in range(n):
+            row[j] = np.float32(np.float64(src[j]) / scale + offset)
 
 
-def from_fixed_point_int16(stored: np.ndarray, scale: float, offset: float) -> np.ndarray:
+def from_fixed_point_int16(stored: np.ndarray, scale: float, offset: float, *,
+                           out: np.ndarray | None = None, box=None) -> np.ndarray:
     """``float32(stored / scale + offset)`` (the division and sum in float64),
-    in one pass.
+    in one pass: the package's one fixed-point decoder.
 
     Bit-identical to NumPy's ``(stored / scale + offset).astype(float32)``
     on an integer array with Python-float ``scale``/``offset`` (NumPy does
     that arithmetic in float64), without its two float64 temporaries.
+    :class:`d3dfacs.geometry.image3d.FixedPointArray` reads with it, and so
+    do the 3D image views (``transforms/views``), straight into a frame.
 
     Parameters
     ----------
     stored : integer array, any shape
     scale, offset : float
+        ``value = stored / scale + offset`` (``scale = 1 / scale_factor``).
+    out : C-contiguous float32 array, optional
+        Decode into ``out[box]`` (or all of ``out``) rather than a new array;
+        the rest of ``out`` is left as it is.
+    box : (slice, slice), optional
+        Step-1 slices of ``out``'s first two axes with ``out[box].shape ==
+        stored.shape`` (a covered box of a frame).
 
     Returns
     -------
-    float32 array of ``stored``'s shape.
+    float32 array: ``out`` if given, else a new array of ``stored``'s shape.
     """
     stored = np.ascontiguousarray(stored)
-    out = np.empty(stored.shape, dtype=np.float32)
-    _from_fixed_point(stored.reshape(-1), float(scale), float(offset), out.reshape(-1))
+    if out is None:
+        out = np.empty(stored.shape, dtype=np.float32)
+    if out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ParameterError(f"out must be a C-contiguous float32 array, got {out.dtype}"
+                             f"{'' if out.flags.c_contiguous else ' (strided)'}")
+    row0 = col0 = 0
+    if box is not None:
+        if out.ndim < 2 or len(box) != 2 or any(s.step not in (None, 1) for s in box):
+            raise ParameterError(f"box must be two step-1 slices of out {out.shape}")
+        row0, col0 = (s.indices(n)[0] for s, n in zip(box, out.shape))
+        target = out[box].shape
+    else:
+        target = out.shape
+    if tuple(target) != stored.shape:
+        raise ParameterError(f"stored {stored.shape} does not fit out {out.shape}"
+                             f"{'' if box is None else f' at {box}'}")
+    if stored.ndim < 2:
+        rows, cols = out.reshape(1, -1), stored.reshape(1, -1)
+    else:
+        inner = int(np.prod(out.shape[2:], dtype=np.int64))
+        rows, cols, col0 = out.reshape(out.shape[0], -1), \
+            stored.reshape(stored.shape[0], -1), col0 * inner
+    if stored.size:
+        _from_fixed_point(cols, float(scale), float(offset), rows, row0, col0)
     return out
 
 

@@ -149,7 +149,7 @@ class SampleMeshes(Transform):
 
 
 TRANSFORM = SampleMeshes(
-    name="sample_meshes", version="3",
+    name="sample_meshes", version="4",  # 4: 3D image views decoded as stored codes read (<=1 ulp)
     description="Sample the globally registered UV space into meshes of one topology (mm).",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS, help="whose registration to sample"),

@@ -10,7 +10,8 @@ The arrays a reader asks for are computed per frame:
   and mask of the same frame resampled by that warp from covered pixels only
   (:func:`~d3dfacs.registration.warp.resample_masked`, as the transforms
   wrote them before; the 3D image's int16 codes are resampled and rounded,
-  as storing it rounded them, then decoded in float32: within 1e-5 mm).
+  as storing it rounded them, then decoded as a read of stored codes is
+  (:meth:`~d3dfacs.geometry.image3d.FixedPointArray.decode`): within 1e-5 mm).
 
 ``register_global`` stores only its one template warp (``template_warp_field``,
 whose ``sources`` attribute names the Step-2 output it chains, ``frame_warps``): a frame's
@@ -310,21 +311,17 @@ class Renderings:
         if stored is None:
             return done["_resampler"](read_frame(source, index))
         # A fixed-point 3D image: resample its int16 codes (the normalised
-        # average is linear) and decode once, where covered: codes times
-        # scale_factor in float32 straight into the frame, not
-        # FixedPointArray.decode's float64 division into a new array (~2 ms
-        # more a frame for values within 1 ulp of these).
+        # average is linear) and decode once, where covered, straight into the
+        # frame's covered box by the one decoder (FixedPointArray.decode: the
+        # values a read of the stored codes gives, bit for bit).
         resampler, codes = done["_resampler"], read_frame(stored, index)
         out = np.zeros(resampler.covered.shape + codes.shape[2:], np.float32)
         if resampler.box is None:
             return out
-        inside = out[resampler.box]
-        np.multiply(resampler.inside(codes, overwrite_input=True),  # a fresh read: ours
-                    np.float32(source.attrs.get("scale_factor", 1.0)), out=inside)
-        offset = np.float32(source.attrs.get("add_offset", 0.0))
-        if offset:
-            inside += offset
-            inside[~resampler.covered[resampler.box]] = 0.0
+        source.decode(resampler.inside(codes, overwrite_input=True),  # a fresh read: ours
+                      out=out, box=resampler.box)
+        if source.offset:
+            out[~resampler.covered] = 0.0
         return out
 
 
