@@ -1,4 +1,5 @@
-"""Principal component analysis that streams blocks of rows.
+"""The package's one principal component analysis: exact in memory
+(:func:`dense_pca`) or streaming blocks of rows (:func:`streaming_pca`).
 
 The full D3DFACS corpus is ~47K frames x 90K coordinates: 17 GB as float32,
 twice that as float64, so the PCA models of the paper's eq. 3 are built
