@@ -16,6 +16,7 @@ import pandas as pd
 from ..store.schema import peak_position
 from ..errors import ParameterError
 from ..runtime.outdir import check_out, staged_out
+from ..runtime.progress import progress_bar
 from ..model.linear import checkerboard
 from ..registration.warp import resample
 from ..transforms.base import AGGREGATE_ID
@@ -328,9 +329,8 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
     phase = time.perf_counter()
     fig4 = set(_figure4_choice(with_truth, figure4_sequences))
     dense_frames, pooled, figure_files = [], {}, {}
-    from tqdm.auto import tqdm
-    for sequence in tqdm(with_truth.to_dict("records"), desc="evaluate: dense error",
-                         unit="seq", disable=not progress):
+    for sequence in progress_bar("evaluate: dense error", iterable=with_truth.to_dict("records"),
+                                 enabled=progress):
         sid = sequence["sequence_id"]
         prefixes = {m: outputs[m][sid] for m in methods if sid in outputs[m]}
         if not prefixes:

@@ -25,13 +25,11 @@ import json
 import os
 import re
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
@@ -41,7 +39,9 @@ import pyarrow.compute as pc
 from ..store import schema as catalogue
 from ..errors import D3dfacsError, FacsParseError, InputError, ParameterError, StoreError
 from ..facs import parse_facs
-from ..runtime.parallel import Choice, choose
+from ..runtime.parallel import Choice, FrameCost, choose_for_frames
+from ..runtime.pool import run_tasks
+from ..runtime.progress import progress_bar
 from ..store import Store
 
 #: Bump when the arrays written for the same sources change meaning.
@@ -951,11 +951,11 @@ def _ingest_locked(store: Store, raw, started: float, *, format, with_groundtrut
     for sequence_id in scan_quarantined:
         view = view.drop(index=sequence_id, errors="ignore")
     last_commit = time.monotonic()
-    bar = _progress(len(specs), progress)
+    bar = progress_bar("ingest", total=len(specs), enabled=progress)
     choice = _choose_executor(specs, workers)
     report.executor = choice.describe()
     try:
-        for result in _run(specs, choice):
+        for result in run_tasks(ingest_sequence, specs, choice):
             bar.update(1)
             _account(report, result)
             result.errors = early.get(result.sequence_id, []) + result.errors
@@ -1111,10 +1111,10 @@ def _value(table: pd.DataFrame, name: str, column: str):
     return None if pd.isna(value) else (value.item() if hasattr(value, "item") else value)
 
 
-#: Measured in-process ingest cost per MB of source files (OBJ + BMP), and
-#: per frame whatever its size (catalogue rows, checksums of small files).
-INGEST_S_PER_MB = 0.03
-INGEST_FIXED_FRAME_S = 0.005
+#: Measured in-process ingest cost of a frame: a part whatever its size
+#: (catalogue rows, checksums of small files) and a part per MB of source
+#: files (OBJ + BMP).
+INGEST_FRAME_COST = FrameCost(fixed_s=0.005, per_unit_s=0.03)
 
 
 def _choose_executor(specs: list[SequenceSpec], workers: int | None) -> Choice:
@@ -1130,30 +1130,5 @@ def _choose_executor(specs: list[SequenceSpec], workers: int | None) -> Choice:
             frame_mb += os.path.getsize(os.path.join(specs[0].raw, name)) / 1e6 if name else 0.0
         except OSError:
             pass
-    per_frame = INGEST_FIXED_FRAME_S + INGEST_S_PER_MB * frame_mb
-    return choose([per_frame * max(len(spec.frames), 1) for spec in specs], workers)
-
-
-def _run(specs: list[SequenceSpec], choice: Choice) -> Iterator[SequenceResult]:
-    if not choice.processes:
-        for spec in specs:
-            yield ingest_sequence(spec)
-        return
-    workers = choice.workers
-    # spawn: the coordinator has zarr's I/O thread running; forking it is unsafe.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending = set()
-        queue = list(specs)
-        # Keep the pool fed without queueing every task up front (bounded memory).
-        while queue or pending:
-            while queue and len(pending) < 2 * workers:
-                pending.add(pool.submit(ingest_sequence, queue.pop(0)))
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                yield future.result()
-
-
-def _progress(total: int, enabled: bool):
-    from tqdm.auto import tqdm
-    return tqdm(total=total, desc="ingest", unit="seq", disable=not enabled or total == 0,
-                dynamic_ncols=True)
+    return choose_for_frames([len(spec.frames) for spec in specs], frame_mb,
+                             INGEST_FRAME_COST, workers)

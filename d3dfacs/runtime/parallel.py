@@ -13,7 +13,14 @@ of percent still land on the right side. A job of fewer sequences than
 workers can only use as many workers as it has sequences; one sequence is
 always run in process.
 
-Giving a worker count explicitly overrides all of this.
+Every job estimates its tasks the same way (:class:`FrameCost`): a task
+of ``n`` frames costs ``n * (fixed_s + per_unit_s * size)`` in-process
+seconds, with ``size`` the frame's size in the unit its rate was measured
+in (UV megapixels for rendering and the pipeline steps, source MB for
+ingest) and the two rates measured per job on the reference machine.
+
+Giving a worker count explicitly overrides all of this. The pool itself is
+:mod:`d3dfacs.runtime.pool`.
 """
 from __future__ import annotations
 
@@ -72,3 +79,27 @@ def choose(task_seconds: Sequence[float], workers: int | None) -> Choice:
     if total >= MARGIN * pooled:
         return Choice(True, w, f"automatic: {estimate}")
     return Choice(False, 1, f"automatic: {estimate}")
+
+
+@dataclass(frozen=True)
+class FrameCost:
+    """Measured in-process seconds of one frame: ``fixed_s + per_unit_s * size``.
+
+    ``fixed_s`` is the part that does not scale with the frame (catalogue
+    rows, small arrays, opening files); ``per_unit_s`` the seconds per unit
+    of frame size (per UV megapixel, or per MB of source files).
+    """
+
+    fixed_s: float
+    per_unit_s: float
+
+    def task_seconds(self, n_frames: int, size: float) -> float:
+        """Estimated seconds of a task of ``n_frames`` frames of this ``size``;
+        a task of no frames still counts as one (it opens its inputs)."""
+        return max(int(n_frames), 1) * (self.fixed_s + self.per_unit_s * float(size))
+
+
+def choose_for_frames(frame_counts: Sequence[int], size: float, cost: FrameCost,
+                      workers: int | None) -> Choice:
+    """:func:`choose` for tasks of these frame counts, each frame of ``size``."""
+    return choose([cost.task_seconds(n, size) for n in frame_counts], workers)

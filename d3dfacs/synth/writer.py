@@ -15,6 +15,8 @@ import pandas as pd
 
 from ..errors import ParameterError
 from ..runtime.outdir import check_out, staged_out
+from ..runtime.parallel import FrameCost, choose_for_frames
+from ..runtime.pool import run_tasks
 from ..facs import parse_facs
 from ..io.landmarks import write_pts
 from .actions import INTENSITY_WEIGHT, check_codes
@@ -285,9 +287,9 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
 
 def _write_sequences(jobs, tasks, workers, label: str, progress: bool) -> pd.DataFrame:
     """Write every sequence (:func:`_run_sequences`); one summary row each."""
-    from tqdm.auto import tqdm
+    from ..runtime.progress import progress_bar
     total = sum(len(p.frames) for _, _, _, p, _ in jobs)
-    bar = tqdm(total=total, desc=label, unit="frame", disable=not progress)
+    bar = progress_bar(label, total=total, unit="frame", enabled=progress)
     rows = []
     try:
         for (subject, folder, peak_codes, plan_s, _), mean_v in zip(
@@ -320,34 +322,18 @@ def _sequence_task(task) -> float:
 
 #: Measured in-process seconds to render and write one frame: a fixed part
 #: plus a part per UV megapixel (0.9 s for a 1024x1280, 30K-vertex frame).
-_FRAME_S, _FRAME_S_PER_MPX = 0.05, 0.65
-
-
-def _choose(tasks, workers: int | None):
-    from ..runtime.parallel import choose
-    def seconds(task):
-        rows, cols = task[7]
-        return len(task[4].frames) * (_FRAME_S + _FRAME_S_PER_MPX * rows * cols / 1e6)
-    return choose([seconds(task) for task in tasks], workers)
+_FRAME_COST = FrameCost(fixed_s=0.05, per_unit_s=0.65)
 
 
 def _run_sequences(tasks, workers: int | None, bar):
     """Mean vertex counts in task order; sequences are independent (each seeds
     its own generator), so processes give byte-identical files."""
-    choice = _choose(tasks, workers)
-    workers = choice.workers
-    if not choice.processes:
-        for task in tasks:
-            yield _sequence_task(task)
-            bar.update(len(task[4].frames))
-        return
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_sequence_task, task) for task in tasks]
-        for task, future in zip(tasks, futures):
-            yield future.result()
-            bar.update(len(task[4].frames))
+    rows, cols = tasks[0][7] if tasks else (0, 0)
+    choice = choose_for_frames([len(task[4].frames) for task in tasks], rows * cols / 1e6,
+                               _FRAME_COST, workers)
+    for task, mean_v in zip(tasks, run_tasks(_sequence_task, tasks, choice, ordered=True)):
+        bar.update(len(task[4].frames))
+        yield mean_v
 
 
 def _write_obj_sequence(root: Path, shape, seed, subject, folder, plan: SequencePlan, laterality,

@@ -194,9 +194,9 @@ class Transform:
 
         Parameters
         ----------
-        inputs : d3dfacs.transforms.runner.SequenceInputs
+        inputs : d3dfacs.transforms.execute.SequenceInputs
             Read access to this sequence's input arrays and catalogue rows.
-        outputs : d3dfacs.transforms.runner.OutputSink
+        outputs : d3dfacs.transforms.sink.OutputSink
             Creates this transform's output arrays (``outputs.create(name,
             shape)``), to be filled frame by frame.
         params : dict

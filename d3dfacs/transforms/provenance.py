@@ -8,7 +8,7 @@ import pandas as pd
 from ..errors import D3dfacsError
 from ..names import DONE, FAILED, MISSING, STALE
 from .base import RAW_STEP, AggregateTransform, fingerprint
-from .runner import current_outputs, input_state
+from .plan import current_outputs, input_state
 
 
 def status(store, steps: list[str] | None = None) -> pd.DataFrame:

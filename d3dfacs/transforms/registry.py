@@ -14,7 +14,8 @@ from ..errors import ParameterError
 from .base import Transform
 
 _PACKAGE = __name__.rsplit(".", 1)[0]
-_FRAMEWORK_MODULES = {"base", "registry", "runner", "provenance", "views"}
+_FRAMEWORK_MODULES = {"base", "registry", "runner", "provenance", "views", "plan", "report",
+                      "sink", "execute", "executors", "commit", "aggregate"}
 
 
 @functools.lru_cache(maxsize=1)
