@@ -255,7 +255,7 @@ def test_fuzz_file_names(names):
     """Scanning a folder of arbitrary byte names: every name is matched, or
     reported (non-UTF-8, frame number out of range) with printable text, or
     ignored, exactly as a bytes-level oracle says; nothing raises."""
-    from d3dfacs.ingest.ingest_raw import DEFAULT_PATTERN, _files_by_frame, compile_pattern
+    from d3dfacs.ingest.scan import DEFAULT_PATTERN, _files_by_frame, compile_pattern
     with tempfile.TemporaryDirectory() as folder:
         base = os.fsencode(folder)
         for name in names:
