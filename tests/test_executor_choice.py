@@ -114,3 +114,17 @@ def test_small_job_runs_in_process_and_explicit_workers_override(two_sequence_st
     # Tiny frames on two sequences: automatic is in process again.
     report = run(store, RASTERISE, force=True, progress=False)
     assert report.executor.startswith("in process (automatic: est."), report.executor
+
+
+def test_each_job_prices_its_frames_with_the_one_cost_model():
+    from d3dfacs.ingest import INGEST_FRAME_COST
+    from d3dfacs.names import RASTERISE
+    from d3dfacs.transforms.executors import frame_cost
+    # rasterise: 0.17 s per paper-size (1024x1280) frame plus 0.005 s fixed.
+    paper_mpx = 1024 * 1280 / 1e6
+    assert frame_cost(RASTERISE).task_seconds(50, paper_mpx) == pytest.approx(50 * 0.175)
+    # Two 50-frame paper-size sequences repay a pool; two 3-frame 32x40 ones do not.
+    assert choose([frame_cost(RASTERISE).task_seconds(50, paper_mpx)] * 2, None).processes
+    assert not choose([frame_cost(RASTERISE).task_seconds(3, 32 * 40 / 1e6)] * 2, None).processes
+    # ingest: 0.03 s per MB of source files plus 0.005 s a frame.
+    assert INGEST_FRAME_COST.task_seconds(10, 6.0) == pytest.approx(10 * 0.185)
