@@ -191,7 +191,7 @@ def test_pts_files_are_written_and_read_in_the_ibug_1_based_convention(tmp_path)
 
 def test_ingest_reads_version_1_synthetic_corpora_as_0_based(tmp_path):
     import json
-    from d3dfacs.ingest.ingest_raw import _pts_origin
+    from d3dfacs.ingest.task import _pts_origin
     assert _pts_origin(tmp_path) == 1  # a real capture tree: IBUG
     (tmp_path / "groundtruth").mkdir()
     manifest = tmp_path / "groundtruth" / "manifest.json"
