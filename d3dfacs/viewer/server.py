@@ -38,6 +38,8 @@ STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
           "/style.css": ("style.css", "text/css; charset=utf-8")}
 CATALOGUE_COLUMNS = ["sequence_id", "subject", "combo", "n_frames", "peak_frame"]
 N_MODEL_MODES = 5
+#: Stages whose per-frame meshes the page offers: registered, and pose-removed.
+MESH_STAGES = ("meshes:", "procrustes:")
 
 
 class NotFound(D3dfacsError):
@@ -56,6 +58,7 @@ class ViewerData:
         self.store = store
         self._sequences = {}
         self._lock = threading.Lock()
+        self._dense = DenseCache(self)
 
     def sequence(self, sequence_id: str):
         from ..access.front import Sequence
@@ -107,7 +110,7 @@ class ViewerData:
             landmarks.append("groundtruth")
         dense = ([s for s in landmarks if s != "groundtruth" and self._has(sequence, s, "warp")]
                  if self._has(sequence, "raw", "groundtruth/canonical_mm") else [])
-        meshes = [s for s in stages if s.startswith("meshes:")]
+        meshes = [s for s in stages if s.startswith(MESH_STAGES)]
         return {"id": sequence.id, "combo": sequence.row["combo"],
                 "frames": [int(f) for f in sequence.frames()],
                 "rows": int(texture.shape[1]), "cols": int(texture.shape[2]),
@@ -126,15 +129,13 @@ class ViewerData:
         return {"stage": stage, "points": np.round(np.asarray(points, np.float64), 2).tolist()}
 
     def heatmap(self, sequence_id: str, stage: str, index: int) -> tuple[bytes, float]:
-        from ..evaluation.dense import sequence_dense_errors
-        sequence = self.sequence(sequence_id)
+        """One frame's dense error (rows, cols) float32 mm, NaN where undefined,
+        and its maximum; every frame of the sequence is computed on the first
+        request (:class:`DenseCache`)."""
         if stage not in self.describe(sequence_id)["dense"]:
             raise NotFound(f"{sequence_id}: no dense error for {stage!r} (needs ground truth)")
-        n = len(sequence.frames())
-        index = _frame(index, n)
-        result = sequence_dense_errors(self.store, sequence.row, {stage: sequence.prefixes[stage]},
-                                       keep_frames=[index], frame_step=n + 1)
-        error = np.asarray(result.maps[(stage, index)], np.float32)
+        maps = self._dense.maps(sequence_id, stage)
+        error = maps[_frame(index, maps.shape[0])]
         finite = error[np.isfinite(error)]
         return error.tobytes(), float(finite.max()) if finite.size else 0.0
 
@@ -162,12 +163,21 @@ class ViewerData:
     def model_info(self, name: str) -> dict:
         model = self.model(name)
         k = min(N_MODEL_MODES, model.shape.n_components)
+        image = self.model_texture(name)
         return {"name": name, "modes": k, "sigma": model.shape.sigma[:k].tolist(),
                 "colours": _mean_colours(model),
+                "texture": None if image is None else list(image.shape[:2]),
+                "uv": np.round(model.uv_grid, 5).ravel().tolist(),
                 "faces": np.asarray(model.faces).ravel().tolist(),
                 "has_au_basis": model.au_basis is not None,
                 "au_codes": [] if model.au_basis is None else
                 [int(c) for c in getattr(model.au_basis, "codes", [])]}
+
+    def model_texture(self, name: str) -> np.ndarray | None:
+        """The texture model's mean UV image (rows, cols, 3) uint8, OBJ
+        convention (row 0 at t = 1), or None (no UV texture model)."""
+        from ..model.linear import model_texture_image
+        return model_texture_image(self.model(name))
 
     def model_mesh(self, name: str, query: dict) -> dict:
         model = self.model(name)
@@ -183,6 +193,45 @@ class ViewerData:
             b[:len(given)] = np.clip(given, -3, 3) * model.shape.sigma[:len(given)]
             vertices = model.reconstruct(b)
         return {"vertices": np.round(np.asarray(vertices, np.float64), 3).ravel().tolist()}
+
+
+class DenseCache:
+    """Dense error maps of whole sequences, (frames, rows, cols) float32 mm,
+    for the last few (sequence, stage) pairs.
+
+    One :func:`~d3dfacs.evaluation.dense.sequence_dense_errors` pass over all
+    frames shares the neutral frame's canonical image, where a pass per frame
+    remade it every time; concurrent requests for the same pair wait for the
+    one computation.
+    """
+
+    def __init__(self, data: "ViewerData", size: int = 6):
+        self.data, self.size = data, size
+        self._maps: dict = {}
+        self._locks: dict = {}
+        self._lock = threading.Lock()
+
+    def maps(self, sequence_id: str, stage: str) -> np.ndarray:
+        key = (sequence_id, stage)
+        with self._lock:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:
+            if key not in self._maps:
+                computed = self._compute(sequence_id, stage)
+                with self._lock:
+                    while len(self._maps) >= self.size:
+                        self._maps.pop(next(iter(self._maps)))
+                    self._maps[key] = computed
+            return self._maps[key]
+
+    def _compute(self, sequence_id: str, stage: str) -> np.ndarray:
+        from ..evaluation.dense import sequence_dense_errors
+        sequence = self.data.sequence(sequence_id)
+        n = len(sequence.frames())
+        result = sequence_dense_errors(self.data.store, sequence.row,
+                                       {stage: sequence.prefixes[stage]},
+                                       keep_frames=range(n), frame_step=1)
+        return np.stack([np.asarray(result.maps[(stage, i)], np.float32) for i in range(n)])
 
 
 def _mean_colours(model) -> list | None:
@@ -276,6 +325,13 @@ class _Handler(BaseHTTPRequestHandler):
             return self._json(data.models())
         if name == "model":
             return self._json(data.model_info(arg("name")))
+        if name == "model_texture":
+            image = data.model_texture(arg("name"))
+            if image is None:
+                raise NotFound(f"model {arg('name')!r} has no UV texture model")
+            return self._send(HTTPStatus.OK, np.ascontiguousarray(image).tobytes(),
+                              "application/octet-stream",
+                              {"X-Rows": str(image.shape[0]), "X-Cols": str(image.shape[1])})
         if name == "model_mesh":
             return self._json(data.model_mesh(arg("name"), query))
         raise NotFound(f"no API {name!r}")

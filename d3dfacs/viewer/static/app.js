@@ -2,13 +2,22 @@
 "use strict";
 
 const FPS = 60;  // D3DFACS capture rate
+const DEFAULT_MODEL = "default";  // d3dfacs.names.DEFAULT_MODEL: Step 6's model
 const STAGE_COLOURS = {lk: [255, 0, 255], lk_tps: [0, 255, 255], aam_tps: [255, 255, 0],
                        aam_flow: [255, 128, 0], aam_dense: [160, 64, 255],
                        groundtruth: [0, 255, 0]};
+// Landmark squares (px): ground truth is drawn first and smaller, so that a
+// method's square on top of it stays visible and the ground truth shows round it.
+const GROUNDTRUTH_SIZE = 3, METHOD_SIZE = 5;
+const MISSING_RGB = [40, 40, 40];  // heat map pixels with no defined error
+const PREFETCH_CONCURRENCY = 4;
 const $ = id => document.getElementById(id);
-const state = {seq: null, frame: 0, playing: false, textures: new Map(), landmarks: {},
-               shown: new Set(), mesh: null, meshFaces: null, model: null};
+const state = {seq: null, frame: 0, playing: false, cache: new Map(), landmarks: {},
+               shown: [], mesh: null, model: null, scaleMm: 5};
 window.viewer = state;
+// Every request the page makes is counted by the Performance API (the tests
+// read it to see that a cached frame is not fetched again).
+performance.setResourceTimingBufferSize(100000);
 
 async function getJSON(url) {
   const response = await fetch(url);
@@ -22,6 +31,17 @@ async function getBytes(url) {
   return [await response.arrayBuffer(), response.headers];
 }
 const q = params => new URLSearchParams(params).toString();
+
+// One promise per URL for the open sequence: each frame's texture, heat maps
+// and mesh are fetched once, prefetched when the sequence opens.
+function cached(url, load) {
+  if (!state.cache.has(url)) {
+    const promise = load(url);
+    promise.catch(() => state.cache.delete(url));  // a failed fetch may be retried
+    state.cache.set(url, promise);
+  }
+  return state.cache.get(url);
+}
 
 // -- catalogue ------------------------------------------------------------------
 async function loadCatalogue() {
@@ -54,33 +74,48 @@ async function loadCatalogue() {
 // -- the player -------------------------------------------------------------------
 async function openSequence(id) {
   const seq = await getJSON("/api/sequence?" + q({id}));
-  Object.assign(state, {seq, frame: 0, textures: new Map(), landmarks: {}, shown: new Set()});
+  Object.assign(state, {seq, frame: 0, cache: new Map(), landmarks: {}, shown: [], mesh: null});
   for (const tr of $("catalogue").tBodies[0].rows) tr.classList.toggle("selected", tr.dataset.id === id);
   $("seq-title").textContent = `${seq.id}  (${seq.combo}, ${seq.frames.length} frames)`;
-  for (const name of ["texture", "overlay", "heatmap"]) {
-    $(name).width = seq.cols; $(name).height = seq.rows;
-  }
+  for (const name of ["texture", "overlay"]) { $(name).width = seq.cols; $(name).height = seq.rows; }
   $("frame").max = String(seq.frames.length - 1);
   $("frame").value = "0";
   const toggles = $("landmark-toggles");
   toggles.replaceChildren("landmarks: ");
   for (const stage of seq.landmarks) {
-    const colour = STAGE_COLOURS[stage] || [255, 255, 255];
-    const box = document.createElement("input");
-    Object.assign(box, {type: "checkbox", className: "lm"});
-    box.dataset.stage = stage;
-    box.addEventListener("change", e => toggleLandmarks(stage, e.target.checked));
+    toggles.appendChild(toggle("lm", stage, STAGE_COLOURS[stage] || [255, 255, 255],
+                               on => toggleLandmarks(stage, on)));
+  }
+  const all = element("button", "all");
+  all.type = "button"; all.id = "lm-all";
+  all.addEventListener("click", showAllLandmarks);
+  toggles.appendChild(all);
+  const heat = $("heat-toggles");
+  heat.replaceChildren();
+  for (const stage of seq.dense) heat.appendChild(toggle("hm", stage, null, () => heatChanged()));
+  // Two methods side by side on one scale from the start: the comparison the page is for.
+  for (const box of [...heat.querySelectorAll("input.hm")].slice(0, 2)) box.checked = true;
+  fillSelect($("mesh-stage"), seq.meshes);
+  $("heatmaps").replaceChildren();  // the last sequence's canvases, of its size
+  heatChanged(false);
+  await showFrame(0);
+  prefetch();
+}
+
+// A checkbox with a colour swatch and the stage name as text.
+function toggle(kind, stage, colour, onChange) {
+  const box = document.createElement("input");
+  Object.assign(box, {type: "checkbox", className: kind});
+  box.dataset.stage = stage;
+  box.addEventListener("change", e => onChange(e.target.checked));
+  const label = document.createElement("label");
+  if (colour) {
     const swatch = element("span", "");
     swatch.className = "swatch";
     swatch.style.background = `rgb(${colour})`;
-    const label = document.createElement("label");
     label.append(box, swatch, stage);  // text nodes: a stage name is never markup
-    toggles.appendChild(label);
-  }
-  fillSelect($("heat-stage"), seq.dense);
-  fillSelect($("mesh-stage"), seq.meshes);
-  state.mesh = null;
-  await showFrame(0);
+  } else label.append(box, stage);
+  return label;
 }
 
 function fillSelect(select, values) {
@@ -95,73 +130,176 @@ function element(tag, text) {
   return node;
 }
 
-async function texture(index) {
-  if (!state.textures.has(index)) {
-    state.textures.set(index, getBytes("/api/texture?" + q({id: state.seq.id, frame: index}))
-      .then(([buffer]) => {
-        const rgb = new Uint8Array(buffer), n = state.seq.rows * state.seq.cols;
-        const image = new ImageData(state.seq.cols, state.seq.rows);
-        for (let i = 0; i < n; i++) {
-          image.data[4 * i] = rgb[3 * i]; image.data[4 * i + 1] = rgb[3 * i + 1];
-          image.data[4 * i + 2] = rgb[3 * i + 2]; image.data[4 * i + 3] = 255;
-        }
-        return image;
-      }));
-  }
-  return state.textures.get(index);
+function textureAt(index) {
+  const seq = state.seq;
+  return cached("/api/texture?" + q({id: seq.id, frame: index}), url => getBytes(url).then(([buffer]) => {
+    const rgb = new Uint8Array(buffer), n = seq.rows * seq.cols;
+    const image = new ImageData(seq.cols, seq.rows);
+    for (let i = 0; i < n; i++) {
+      image.data[4 * i] = rgb[3 * i]; image.data[4 * i + 1] = rgb[3 * i + 1];
+      image.data[4 * i + 2] = rgb[3 * i + 2]; image.data[4 * i + 3] = 255;
+    }
+    return image;
+  }));
 }
 
+function heatmapAt(stage, index) {
+  return cached("/api/heatmap?" + q({id: state.seq.id, stage, frame: index}),
+                url => getBytes(url).then(([buffer]) => new Float32Array(buffer)));
+}
+
+function meshAt(stage, index) {
+  return cached("/api/mesh?" + q({id: state.seq.id, stage, frame: index}), getJSON);
+}
+
+const heatStages = () => [...document.querySelectorAll("input.hm:checked")].map(b => b.dataset.stage);
+
+// Everything each frame shows, fetched ahead (a few requests at a time, the
+// current frame's first); the player's data-prefetched says when all is in.
+async function prefetch() {
+  const seq = state.seq, stage = $("mesh-stage").value, jobs = [];
+  const ticket = state.prefetchTicket = (state.prefetchTicket || 0) + 1;
+  $("player").dataset.prefetched = "no";
+  for (let i = 0; i < seq.frames.length; i++) {
+    jobs.push(() => textureAt(i));
+    for (const s of heatStages()) jobs.push(() => heatmapAt(s, i));
+    if (stage) jobs.push(() => meshAt(stage, i));
+  }
+  const worker = async () => {
+    while (jobs.length && state.seq === seq) await jobs.shift()().catch(() => null);
+  };
+  await Promise.all(Array.from({length: PREFETCH_CONCURRENCY}, worker));
+  if (ticket === state.prefetchTicket) $("player").dataset.prefetched = "yes";
+}
+state.prefetch = prefetch;
+
+// Show frame ``index`` on every canvas once its data is in; resolves when drawn.
 async function showFrame(index) {
   const seq = state.seq;
   state.frame = index;
   $("frame").value = String(index);
   $("frame-label").textContent = `frame ${seq.frames[index]}  t = ${(index / FPS).toFixed(3)} s`;
-  const image = await texture(index);
-  if (state.frame !== index) return;
+  const stages = heatStages(), meshStage = $("mesh-stage").value;
+  const [image, maps, mesh] = await Promise.all([
+    textureAt(index), Promise.all(stages.map(s => heatmapAt(s, index))),
+    meshStage ? meshAt(meshStage, index).catch(() => null) : null]);
+  if (state.frame !== index || state.seq !== seq) return;
   $("texture").getContext("2d").putImageData(image, 0, 0);
   $("texture").dataset.frame = String(index);
   drawOverlay();
-  if (!state.playing) { drawMesh(); drawHeatmap(); }
-  for (let k = 1; k <= 4 && index + k < seq.frames.length; k++) texture(index + k);
+  stages.forEach((stage, k) => drawHeatmap(stage, maps[k], index));
+  if (mesh) drawMesh(meshStage, mesh, index);
 }
+state.showFrame = showFrame;
 
 async function toggleLandmarks(stage, on) {
   if (on && !state.landmarks[stage]) {
     state.landmarks[stage] = (await getJSON("/api/landmarks?" + q({id: state.seq.id, stage}))).points;
   }
-  on ? state.shown.add(stage) : state.shown.delete(stage);
+  state.shown = state.shown.filter(s => s !== stage);
+  if (on) state.shown.push(stage);
   drawOverlay();
+}
+
+async function showAllLandmarks() {
+  const boxes = [...document.querySelectorAll("input.lm")];
+  for (const box of boxes) box.checked = true;
+  await Promise.all(boxes.map(box => toggleLandmarks(box.dataset.stage, true)));
 }
 
 function drawOverlay() {
   const canvas = $("overlay"), context = canvas.getContext("2d");
   context.clearRect(0, 0, canvas.width, canvas.height);
-  for (const stage of state.shown) {
+  // Ground truth first (and smaller): the methods drawn after it stay visible.
+  const order = [...state.shown].sort((a, b) => (b === "groundtruth") - (a === "groundtruth"));
+  for (const stage of order) {
     const points = (state.landmarks[stage] || [])[state.frame];
     if (!points) continue;
+    const size = stage === "groundtruth" ? GROUNDTRUTH_SIZE : METHOD_SIZE, half = (size - 1) / 2;
     context.fillStyle = `rgb(${STAGE_COLOURS[stage] || [255, 255, 255]})`;
-    for (const [x, y] of points) context.fillRect(Math.round(x) - 2, Math.round(y) - 2, 5, 5);
+    for (const [x, y] of points) context.fillRect(Math.round(x) - half, Math.round(y) - half, size, size);
   }
   canvas.dataset.shown = [...state.shown].sort().join(",");
+  canvas.dataset.order = order.join(",");
   canvas.dataset.frame = String(state.frame);
 }
 
-async function drawHeatmap() {
-  const stage = $("heat-stage").value, canvas = $("heatmap");
-  if (!stage) { canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height); return; }
-  const index = state.frame;
-  const [buffer, headers] = await getBytes("/api/heatmap?" + q({id: state.seq.id, stage, frame: index}));
-  if (index !== state.frame) return;
-  const error = new Float32Array(buffer), top = Number(headers.get("X-Max-mm")) || 1;
-  const image = new ImageData(canvas.width, canvas.height);
+// -- the dense error on one fixed mm scale -------------------------------------------
+// The colour map (documented in d3dfacs/viewer/__init__.py): t = clamp(e / scale, 0, 1),
+// rgb = 255 * (min(1, 2t), 1 - |2t - 1|, max(0, 1 - 2t)): blue 0 mm, green scale/2,
+// red at and above the scale; grey where the error is undefined (NaN).
+function colourOf(e, scale) {
+  if (!Number.isFinite(e)) return MISSING_RGB;
+  const t = Math.min(1, Math.max(0, e / scale));
+  return [255 * Math.min(1, 2 * t), 255 * (1 - Math.abs(2 * t - 1)), 255 * Math.max(0, 1 - 2 * t)];
+}
+
+function heatCanvas(stage) {
+  return [...document.querySelectorAll("#heatmaps canvas.heatmap")].find(c => c.dataset.stage === stage);
+}
+
+// The checked methods' canvases (one each, in the list's order), redrawn.
+function heatChanged(redraw = true) {
+  const box = $("heatmaps"), seq = state.seq;
+  const figures = heatStages().map(stage => {
+    const canvas = heatCanvas(stage) || document.createElement("canvas");
+    if (!canvas.dataset.stage) {
+      Object.assign(canvas, {className: "heatmap", width: seq.cols, height: seq.rows});
+      canvas.dataset.stage = stage;
+    }
+    const figure = document.createElement("figure");
+    figure.append(canvas, element("figcaption", stage));
+    return figure;
+  });
+  box.replaceChildren(...figures);
+  if (redraw) { showFrame(state.frame); prefetch(); }
+}
+
+function drawHeatmap(stage, error, index) {
+  const canvas = heatCanvas(stage);
+  if (!canvas) return;
+  const image = new ImageData(canvas.width, canvas.height), scale = state.scaleMm;
   for (let i = 0; i < error.length; i++) {
-    const e = error[i], t = Math.min(1, e / top);
-    const rgb = Number.isFinite(e) ? [255 * Math.min(1, 2 * t), 255 * (1 - Math.abs(2 * t - 1)), 255 * Math.max(0, 1 - 2 * t)] : [40, 40, 40];
-    image.data.set([rgb[0], rgb[1], rgb[2], 255], 4 * i);
+    const rgb = colourOf(error[i], scale);
+    image.data[4 * i] = rgb[0]; image.data[4 * i + 1] = rgb[1];
+    image.data[4 * i + 2] = rgb[2]; image.data[4 * i + 3] = 255;
   }
   canvas.getContext("2d").putImageData(image, 0, 0);
-  $("heat-max").textContent = `0 (blue) .. ${top.toFixed(2)} mm (red)`;
   canvas.dataset.frame = String(index);
+  canvas.dataset.scale = String(scale);
+}
+
+const LEGEND_TICKS = 5;
+// The legend: the colour map from 0 to the scale, left to right, and its numbers (mm).
+function drawLegend() {
+  const canvas = $("legend"), context = canvas.getContext("2d"), scale = state.scaleMm;
+  const image = context.createImageData(canvas.width, canvas.height);
+  for (let x = 0; x < canvas.width; x++) {
+    const rgb = colourOf(scale * x / (canvas.width - 1), scale);
+    for (let y = 0; y < canvas.height; y++) image.data.set([rgb[0], rgb[1], rgb[2], 255], 4 * (y * canvas.width + x));
+  }
+  context.putImageData(image, 0, 0);
+  const ticks = [];
+  for (let k = 0; k < LEGEND_TICKS; k++) {
+    const value = scale * k / (LEGEND_TICKS - 1);
+    const tick = element("span", k === LEGEND_TICKS - 1 ? `≥ ${+value.toFixed(3)} mm` : +value.toFixed(3));
+    tick.dataset.mm = String(value);
+    ticks.push(tick);
+  }
+  $("legend-ticks").replaceChildren(...ticks);
+  canvas.dataset.scale = String(scale);
+}
+
+function setScale() {
+  const value = Number($("heat-scale").value);
+  if (!(value > 0) || !Number.isFinite(value)) {
+    $("heat-scale-error").textContent = "the scale is a positive number of mm";
+    return;
+  }
+  $("heat-scale-error").textContent = "";
+  state.scaleMm = value;
+  drawLegend();
+  if (state.seq) showFrame(state.frame);
 }
 
 function tick(time) {
@@ -178,28 +316,27 @@ function setPlaying(on) {
   if (state.playing) {
     state.playStart = performance.now(); state.playFrom = state.frame;
     requestAnimationFrame(tick);
-  } else if (state.seq) { drawMesh(); drawHeatmap(); }
+  }
 }
 
 // -- 3D -------------------------------------------------------------------------------
 let meshView = null, modelView = null;
-async function drawMesh() {
-  const stage = $("mesh-stage").value;
-  if (!stage || !state.seq) return;
-  const index = state.frame;
-  const mesh = await getJSON("/api/mesh?" + q({id: state.seq.id, stage, frame: index}));
-  if (index !== state.frame) return;
+function drawMesh(stage, mesh, index) {
   meshView = meshView || new MeshView($("mesh3d"));
   const key = state.seq.id + stage;
   if (state.mesh !== key) { meshView.setMesh(mesh.vertices, mesh.faces, mesh.colours); state.mesh = key; }
   else { meshView.setColours(mesh.colours, mesh.vertices.length / 3); meshView.setVertices(mesh.vertices, false); }
   $("mesh3d").dataset.frame = String(index);
+  $("mesh3d").dataset.stage = stage;
 }
 
 async function loadModels() {
   const names = await getJSON("/api/models");
   fillSelect($("model-name"), names);
-  if (names.length) await openModel(names[0]);
+  if (!names.length) return;
+  const first = names.includes(DEFAULT_MODEL) ? DEFAULT_MODEL : names[0];
+  $("model-name").value = first;
+  await openModel(first);
 }
 
 async function openModel(name) {
@@ -217,6 +354,16 @@ async function openModel(name) {
     sliders.appendChild(label);
   }
   $("model-status").textContent = info.has_au_basis ? `AUs: ${info.au_codes.join(", ")}` : "no AU basis";
+  // The texture model's mean UV image, mapped through the model's uv_grid.
+  info.image = null;
+  if (info.texture) {
+    const [buffer] = await getBytes("/api/model_texture?" + q({name}));
+    const [rows, cols] = info.texture, rgb = new Uint8Array(buffer);
+    info.image = new ImageData(cols, rows);
+    for (let i = 0; i < rows * cols; i++) {
+      info.image.data.set([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2], 255], 4 * i);
+    }
+  }
   await synthesise(true);
 }
 
@@ -226,9 +373,13 @@ async function synthesise(first) {
   try {
     const mesh = await getJSON("/api/model_mesh?" + q(facs ? {name: info.name, facs} : {name: info.name, b}));
     modelView = modelView || new MeshView($("model3d"));
-    if (first === true) modelView.setMesh(mesh.vertices, info.faces, info.colours);
-    else modelView.setVertices(mesh.vertices, false);
+    if (first === true) {
+      modelView.setTexture(info.image, info.uv);
+      modelView.setMesh(mesh.vertices, info.faces, info.colours);
+    } else modelView.setVertices(mesh.vertices, false);
     $("model3d").dataset.query = facs || b;
+    $("model3d").dataset.model = info.name;
+    $("model3d").dataset.textured = String(!!info.image);
     $("model-status").textContent = facs ? `synthesised ${facs}` : `b = (${b}) sd`;
   } catch (error) { $("model-status").textContent = error.message; }
 }
@@ -238,9 +389,11 @@ $("query").addEventListener("submit", e => { e.preventDefault(); loadCatalogue()
 $("aus").addEventListener("input", () => loadCatalogue());
 $("play").addEventListener("click", () => setPlaying(!state.playing));
 $("frame").addEventListener("input", e => { setPlaying(false); showFrame(Number(e.target.value)); });
-$("heat-stage").addEventListener("change", drawHeatmap);
-$("mesh-stage").addEventListener("change", () => { state.mesh = null; drawMesh(); });
+$("heat-scale").addEventListener("change", setScale);
+$("mesh-stage").addEventListener("change", () => { state.mesh = null; showFrame(state.frame); prefetch(); });
 $("model-name").addEventListener("change", e => openModel(e.target.value));
 $("synth-form").addEventListener("submit", e => { e.preventDefault(); synthesise(); });
+$("heat-scale").value = String(state.scaleMm);
+drawLegend();
 loadCatalogue();
 loadModels().catch(error => { $("model-status").textContent = error.message; });

@@ -1,21 +1,24 @@
-// A small WebGL mesh view: per-vertex colours, a head light, mouse rotate and zoom.
+// A small WebGL mesh view: per-vertex colours or a UV texture, a head light,
+// mouse rotate and zoom.
 "use strict";
 
 const VERTEX_SHADER = `
-attribute vec3 position; attribute vec3 normal; attribute vec3 colour;
+attribute vec3 position; attribute vec3 normal; attribute vec3 colour; attribute vec2 uv;
 uniform mat4 model; uniform mat4 projection;
-varying vec3 vColour; varying vec3 vNormal;
+varying vec3 vColour; varying vec3 vNormal; varying vec2 vUV;
 void main() {
   vec4 p = model * vec4(position, 1.0);
-  vNormal = mat3(model) * normal; vColour = colour;
+  vNormal = mat3(model) * normal; vColour = colour; vUV = uv;
   gl_Position = projection * p;
 }`;
 const FRAGMENT_SHADER = `
 precision mediump float;
-varying vec3 vColour; varying vec3 vNormal;
+varying vec3 vColour; varying vec3 vNormal; varying vec2 vUV;
+uniform bool textured; uniform sampler2D image;
 void main() {
   float light = abs(dot(normalize(vNormal), vec3(0.0, 0.0, 1.0)));
-  gl_FragColor = vec4(vColour * (0.35 + 0.65 * light), 1.0);
+  vec3 albedo = textured ? texture2D(image, vUV).rgb : vColour;
+  gl_FragColor = vec4(albedo * (0.35 + 0.65 * light), 1.0);
 }`;
 
 function compile(gl, kind, source) {
@@ -49,7 +52,8 @@ class MeshView {
     gl.linkProgram(program);
     this.program = program;
     this.buffers = {position: gl.createBuffer(), normal: gl.createBuffer(),
-                    colour: gl.createBuffer(), index: gl.createBuffer()};
+                    colour: gl.createBuffer(), uv: gl.createBuffer(), index: gl.createBuffer()};
+    this.texture = null;
     this.yaw = 0; this.pitch = 0; this.distance = 3.4; this.count = 0;
     this._mouse(canvas);
   }
@@ -79,6 +83,24 @@ class MeshView {
     this.count = faces.length;
     this.setColours(colours, vertices.length / 3);
     this.setVertices(vertices, true);
+  }
+  // A UV image (ImageData, OBJ convention: its first row at t = 1) and each
+  // vertex's (s, t), flattened; null for none (per-vertex colours).
+  setTexture(image, uv) {
+    const gl = this.gl;
+    if (!image) { this.texture = null; return; }
+    this.texture = this.texture || gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, this.texture);
+    gl.pixelStorei(gl.UNPACK_FLIP_Y_WEBGL, true);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGB, gl.RGB, gl.UNSIGNED_BYTE, image);
+    gl.pixelStorei(gl.UNPACK_FLIP_Y_WEBGL, false);
+    // Any size (WebGL 1 has no mipmaps or repeat off powers of two).
+    for (const [key, value] of [[gl.TEXTURE_MIN_FILTER, gl.LINEAR], [gl.TEXTURE_MAG_FILTER, gl.LINEAR],
+                                [gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE], [gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE]]) {
+      gl.texParameteri(gl.TEXTURE_2D, key, value);
+    }
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers.uv);
+    gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(uv), gl.STATIC_DRAW);
   }
   setColours(colours, n) {
     const rgb = new Float32Array(n * 3);
@@ -126,6 +148,19 @@ class MeshView {
       gl.enableVertexAttribArray(at);
       gl.vertexAttribPointer(at, 3, gl.FLOAT, false, 0, 0);
     }
+    const uvAt = gl.getAttribLocation(p, "uv");
+    if (this.texture) {
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers.uv);
+      gl.enableVertexAttribArray(uvAt);
+      gl.vertexAttribPointer(uvAt, 2, gl.FLOAT, false, 0, 0);
+      gl.activeTexture(gl.TEXTURE0);
+      gl.bindTexture(gl.TEXTURE_2D, this.texture);
+    } else {
+      gl.disableVertexAttribArray(uvAt);
+      gl.vertexAttrib2f(uvAt, 0, 0);
+    }
+    gl.uniform1i(gl.getUniformLocation(p, "textured"), this.texture ? 1 : 0);
+    gl.uniform1i(gl.getUniformLocation(p, "image"), 0);
     const s = 1 / this.radius, c = this.centre;
     const cy = Math.cos(this.yaw), sy = Math.sin(this.yaw), cp = Math.cos(this.pitch), sp = Math.sin(this.pitch);
     const scale = new Float32Array([s, 0, 0, 0, 0, s, 0, 0, 0, 0, s, 0, -c[0] * s, -c[1] * s, -c[2] * s, 1]);
