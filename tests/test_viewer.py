@@ -561,7 +561,8 @@ def test_tampered_steps_run_no_script_in_the_page(tampered, browser):
         wait_for(driver, "return document.getElementById('model3d').dataset.model === 'default'")
         driver.find_element(By.CSS_SELECTOR, "#catalogue tbody tr[data-id='Eva/12']").click()
         wait_for(driver, "return document.getElementById('texture').dataset.frame === '0'")
-        wait_for(driver, "return document.getElementById('mesh-stage').options.length === 2")
+        # meshes:lk, procrustes:lk and the forged meshes_<payload>.
+        wait_for(driver, "return document.getElementById('mesh-stage').options.length === 3")
         wait_for(driver, "return document.querySelectorAll('input.lm').length === 2")
         import time
         time.sleep(1.0)  # an <img src=x> fails to load within this

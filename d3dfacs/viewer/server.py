@@ -132,8 +132,6 @@ class ViewerData:
         """One frame's dense error (rows, cols) float32 mm, NaN where undefined,
         and its maximum; every frame of the sequence is computed on the first
         request (:class:`DenseCache`)."""
-        if stage not in self.describe(sequence_id)["dense"]:
-            raise NotFound(f"{sequence_id}: no dense error for {stage!r} (needs ground truth)")
         maps = self._dense.maps(sequence_id, stage)
         error = maps[_frame(index, maps.shape[0])]
         finite = error[np.isfinite(error)]
@@ -214,15 +212,22 @@ class DenseCache:
     def maps(self, sequence_id: str, stage: str) -> np.ndarray:
         key = (sequence_id, stage)
         with self._lock:
+            if key in self._maps:
+                return self._maps[key]
+        if stage not in self.data.describe(sequence_id)["dense"]:  # before a lock is kept for it
+            raise NotFound(f"{sequence_id}: no dense error for {stage!r} (needs ground truth)")
+        with self._lock:
             lock = self._locks.setdefault(key, threading.Lock())
         with lock:
-            if key not in self._maps:
-                computed = self._compute(sequence_id, stage)
+            with self._lock:
+                maps = self._maps.get(key)
+            if maps is None:
+                maps = self._compute(sequence_id, stage)
                 with self._lock:
                     while len(self._maps) >= self.size:
                         self._maps.pop(next(iter(self._maps)))
-                    self._maps[key] = computed
-            return self._maps[key]
+                    self._maps[key] = maps
+            return maps
 
     def _compute(self, sequence_id: str, stage: str) -> np.ndarray:
         from ..evaluation.dense import sequence_dense_errors

@@ -181,13 +181,13 @@ async function showFrame(index) {
   $("frame-label").textContent = `frame ${seq.frames[index]}  t = ${(index / FPS).toFixed(3)} s`;
   const stages = heatStages(), meshStage = $("mesh-stage").value;
   const [image, maps, mesh] = await Promise.all([
-    textureAt(index), Promise.all(stages.map(s => heatmapAt(s, index))),
+    textureAt(index), Promise.all(stages.map(s => heatmapAt(s, index).catch(() => null))),
     meshStage ? meshAt(meshStage, index).catch(() => null) : null]);
   if (state.frame !== index || state.seq !== seq) return;
   $("texture").getContext("2d").putImageData(image, 0, 0);
   $("texture").dataset.frame = String(index);
   drawOverlay();
-  stages.forEach((stage, k) => drawHeatmap(stage, maps[k], index));
+  stages.forEach((stage, k) => maps[k] && drawHeatmap(stage, maps[k], index));
   if (mesh) drawMesh(meshStage, mesh, index);
 }
 state.showFrame = showFrame;
