@@ -221,7 +221,9 @@ def test_page_draws_texture_landmarks_meshes_and_filters(server, browser, pipeli
 
 MISSING = (40, 40, 40)  # the page's grey where the dense error is undefined
 GREEN = (0, 255, 0)     # ground truth's landmark colour
-YELLOW = (255, 255, 0)  # aam_tps's
+#: The page's landmark colours of the Step-2 methods.
+METHOD_COLOURS = {"lk": (255, 0, 255), "lk_tps": (0, 255, 255), "aam_tps": (255, 255, 0),
+                  "aam_flow": (255, 128, 0), "aam_dense": (160, 64, 255)}
 
 
 def colour_map(error_mm: np.ndarray, scale_mm: float) -> np.ndarray:
@@ -317,32 +319,38 @@ def test_landmarks_draw_ground_truth_first_and_smaller(server, browser, pipeline
     index = 6
     set_frame(driver, index)
     sequence = store.sequence(sequence_id)
-    method = "aam_tps"
     truth = np.asarray(store.open_array(f"{sequence.prefixes['raw']}/groundtruth/landmarks_px")[index])
-    tracked = np.asarray(store.open_array(f"{sequence.prefixes[method]}/landmarks")[index])
+    g = np.floor(np.round(truth, 2) + 0.5).astype(int)    # JS Math.round of the served points
+    rows, cols = np.asarray(store.open_array(f"{sequence.prefixes['raw']}/texture")).shape[1:3]
+    inside = ((g >= 3) & (g < np.array([cols, rows]) - 3)).all(axis=1)
+
+    def rounded(method):
+        tracked = np.asarray(store.open_array(f"{sequence.prefixes[method]}/landmarks")[index])
+        m = np.floor(np.round(tracked, 2) + 0.5).astype(int)
+        return m, np.array([(np.abs(m - p).max(axis=1) <= 2).any() for p in g])  # under a 5 px square
+    def ring(m):
+        """Pixels 2 px from a ground-truth landmark that no square but a 5 px one there covers."""
+        return [(x, y) for p in g[inside] for x in (p[0] - 2, p[0] + 2) for y in (p[1] - 2, p[1], p[1] + 2)
+                if (np.abs(m - (x, y)).max(axis=1) > 2).all() and (np.abs(g - (x, y)).max(axis=1) > 1).all()]
+    # The method farthest off the ground truth: most of its pixels to check.
+    method = max(METHOD_COLOURS, key=lambda k: len(ring(rounded(k)[0])))
+    colour = METHOD_COLOURS[method]
+    m, covered = rounded(method)
+    under, bare = inside & covered, inside & ~covered
+    assert under.sum() >= 5 and len(ring(m)) >= 5, (method, under.sum(), len(ring(m)))
     # The method first, ground truth last: the order of clicks must not matter.
     driver.find_element(By.CSS_SELECTOR, f"input.lm[data-stage='{method}']").click()
     driver.find_element(By.CSS_SELECTOR, "input.lm[data-stage='groundtruth']").click()
     wait_for(driver, "return document.getElementById('overlay').dataset.shown === "
              f"'{','.join(sorted([method, 'groundtruth']))}'")
     overlay = pixels(driver, "#overlay")
-    g = np.floor(np.round(truth, 2) + 0.5).astype(int)    # JS Math.round of the served points
-    m = np.floor(np.round(tracked, 2) + 0.5).astype(int)
-    rows, cols = overlay.shape[:2]
-    inside = ((g >= 3) & (g < np.array([cols, rows]) - 3)).all(axis=1)
-    covered = np.array([(np.abs(m - p).max(axis=1) <= 2).any() for p in g])  # under a 5 px square
-    colour = YELLOW
-    under, bare = inside & covered, inside & ~covered
-    assert under.sum() >= 5 and bare.sum() >= 1, (under.sum(), bare.sum())
+    assert overlay.shape[:2] == (rows, cols)
     # Where a method's square overlaps the ground truth, the method shows (drawn after it) ...
     assert (overlay[g[under, 1], g[under, 0], :3] == colour).all()
-    # ... and uncovered ground truth shows green, as a 3 px square: nothing 2 px out.
+    # ... uncovered ground truth shows green, as a 3 px square: nothing 2 px out.
     assert (overlay[g[bare, 1], g[bare, 0], :3] == GREEN).all()
-    for p in g[bare]:
-        ring = [(p[0] + dx, p[1] + dy) for dx in (-2, 2) for dy in (-2, 0, 2)]
-        for x, y in ring:
-            if (np.abs(m - (x, y)).max(axis=1) > 2).all() and (np.abs(g - (x, y)).max(axis=1) > 1).all():
-                assert overlay[y, x, 3] == 0, (x, y, overlay[y, x])
+    for x, y in ring(m):
+        assert overlay[y, x, 3] == 0, (x, y, overlay[y, x])
     # Every method's landmarks at once, for the screenshot.
     driver.find_element(By.ID, "lm-all").click()
     expected = ",".join(sorted(driver.execute_script(
