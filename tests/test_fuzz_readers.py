@@ -19,6 +19,7 @@ import os
 import re
 import struct
 import tempfile
+import time
 import tracemalloc
 from pathlib import Path
 
@@ -36,7 +37,13 @@ from d3dfacs.io.obj import read_obj, write_obj
 from d3dfacs.io.ply import read_ply, write_ply
 
 EXAMPLES = int(os.environ.get("D3DFACS_FUZZ_EXAMPLES", "200"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=2000, derandomize=True, database=None,
+#: Seconds one parse may take. Judged by :func:`parses_or_raises_own_error`,
+#: not by Hypothesis' deadline: the first input reaching a numba kernel (an
+#: error path, say) compiles it, seconds on a cold cache, which Hypothesis
+#: would call a DeadlineExceeded. A slow parse is therefore timed again; only
+#: one that is slow twice (a real hang or blow-up, not a compile) fails.
+DEADLINE_S = 2.0
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 HUGE_TEXT = [b"0", b"-1", b"99999999999999999999999", b"4294967296", b"2147483648",
@@ -119,11 +126,18 @@ def mutated(draw, bases: list[bytes], binary_fields: tuple[int, ...] = ()):
 def parses_or_raises_own_error(read, data, **kwargs):
     """What ``read`` returns, or None when it refused with our own error
     (which must carry a message); any other exception fails the test."""
-    try:
-        return read(data, **kwargs)
-    except D3dfacsError as exc:
-        assert str(exc).strip(), "error without a message"
-        return None
+    for attempt in range(2):
+        started = time.perf_counter()
+        try:
+            result = read(data, **kwargs)
+        except D3dfacsError as exc:
+            assert str(exc).strip(), "error without a message"
+            result = None
+        took = time.perf_counter() - started
+        if took <= DEADLINE_S:
+            return result
+    raise AssertionError(f"{getattr(read, '__name__', read)} took {took:.1f} s on this input "
+                         f"twice (over {DEADLINE_S} s even once compiled)")
 
 
 # Compile the numba code and import the oracles once, outside the deadline.
@@ -140,14 +154,59 @@ def _obj_vertices_plainly(data: bytes) -> np.ndarray:
     return np.array([[float(x) for x in row] for row in rows], dtype=np.float64).reshape(-1, 3)
 
 
+def _obj_plainly(data: bytes) -> dict:
+    """Independent decoding of an OBJ: ``vt`` rows (first two numbers) and
+    each face's corners resolved to 0-based ``v``/``vt`` indices (negative
+    ones relative to the rows defined so far), fan-triangulated."""
+    counts = {"v": 0, "vt": 0}
+    uvs, faces_v, faces_vt = [], [], []
+    for line in data.decode("utf-8", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["vt"]:
+            uvs.append([float(x) for x in words[1:3]])
+        if words[:1] in (["v"], ["vt"]):
+            counts[words[0]] += 1
+        if words[:1] != ["f"]:
+            continue
+        corners = []
+        for token in words[1:]:
+            parts = token.split("/")
+            refs = [(int(parts[k]), kind) for k, kind in ((0, "v"), (1, "vt"))
+                    if k < len(parts) and parts[k]]
+            corners.append({kind: i - 1 if i > 0 else counts[kind] + i for i, kind in refs})
+        for k in range(1, len(corners) - 1):
+            fan = (corners[0], corners[k], corners[k + 1])
+            faces_v.append([c["v"] for c in fan])
+            if all("vt" in c for c in fan):
+                faces_vt.append([c["vt"] for c in fan])
+    return {"uvs": np.array(uvs, dtype=np.float64).reshape(-1, 2),
+            "faces_v": np.array(faces_v, dtype=np.int64).reshape(-1, 3),
+            "faces_vt": np.array(faces_vt, dtype=np.int64).reshape(-1, 3) if faces_vt else None}
+
+
+def check_obj_against_oracle(mesh, data: bytes) -> None:
+    """Vertices, UVs, faces and UV faces of a parsed OBJ against the plain
+    decoding, and every face index inside its table."""
+    plain = _obj_plainly(data)
+    np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
+                               _obj_vertices_plainly(data), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mesh.uvs, dtype=np.float64), plain["uvs"], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(mesh.faces_v, dtype=np.int64), plain["faces_v"])
+    if mesh.faces_vt is None:
+        assert plain["faces_vt"] is None or len(mesh.faces_v) == 0
+    else:
+        np.testing.assert_array_equal(np.asarray(mesh.faces_vt, dtype=np.int64), plain["faces_vt"])
+        assert mesh.faces_vt.size == 0 or 0 <= mesh.faces_vt.min() <= mesh.faces_vt.max() < len(mesh.uvs)
+    assert mesh.faces_v.size == 0 or 0 <= mesh.faces_v.min() <= mesh.faces_v.max() < len(mesh.vertices)
+
+
 @FUZZ
 @given(mutated(VALID["obj"]))
 def test_fuzz_read_obj(data):
     mesh = parses_or_raises_own_error(read_obj, data, source="fuzz.obj")
     if mesh is None:
         return
-    np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
-                               _obj_vertices_plainly(data), rtol=1e-6)
+    check_obj_against_oracle(mesh, data)
 
 
 # BMP header fields: file size, pixel offset, info size, width, height,
@@ -190,11 +249,22 @@ def test_fuzz_read_ply(data):
     mesh = parses_or_raises_own_error(read_ply, data, source="fuzz.ply")
     if mesh is None:
         return
+    check_ply_against_oracle(mesh, data)
+
+
+def check_ply_against_oracle(mesh, data: bytes) -> None:
+    """Every face index inside the vertex table, and vertices and faces
+    equal to trimesh's decoding where trimesh reads the same counts."""
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    assert faces.size == 0 or 0 <= faces.min() <= faces.max() < len(mesh.vertices)
     other = _trimesh_ply(data)
     vertices = getattr(other, "vertices", None)
     if vertices is not None and len(vertices) == len(mesh.vertices):
         np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
                                    np.asarray(vertices, dtype=np.float64), rtol=1e-6)
+        other_faces = np.asarray(getattr(other, "faces", np.zeros((0, 3))), dtype=np.int64)
+        if len(other_faces) == len(faces):
+            np.testing.assert_array_equal(faces, other_faces)
 
 
 def _pts_plainly(data: bytes) -> np.ndarray:

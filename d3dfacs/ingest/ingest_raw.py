@@ -616,8 +616,10 @@ def ingest_sequence(spec: SequenceSpec) -> SequenceResult:
         return result
     key = content_hash(spec, checksums)
     store = _task_store(spec.store_url, spec.storage_options)
+    # Unchanged only if the stored arrays are still the ones written: a
+    # damaged prefix (a deleted chunk, a flipped bit) is written afresh.
     if spec.catalogued_hash == key and spec.catalogued_prefix \
-            and store.prefix_is_complete(spec.catalogued_prefix):
+            and store.prefix_damage(spec.catalogued_prefix) is None:
         return SequenceResult(sequence_id, "unchanged")
     # Never the prefix of an older version: a reader may still be on it.
     prefix = store.fresh_array_prefix(sequence_id, "raw", key[:16])

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..errors import ParameterError
-from ..runtime.outdir import check_files, check_out, staged_out
+from ..errors import ParameterError, StoreError
+from ..runtime.outdir import check_files, check_out, confined, staged_out
 from ..names import AGGREGATE_ID, DONE, MODEL_PREFIX, model_step, procrustes_step
 from .linear import MorphableModel, load_model, resynthesis_report, resynthesise
 
@@ -71,7 +71,7 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
     meshes = resynthesise(model, b_t)
     frames = store.table("frames")
     frames = frames[frames["sequence_id"] == sequence_id].sort_values("frame_index")["frame"]
-    stem = sequence_id.split("/", 1)[1]
+    stem = _file_stem(store, sequence_id)
     derived = store.table("derived")
     row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)
                   & (derived["status"] == DONE)]
@@ -80,11 +80,27 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
     names = [f"{stem}_{int(frame):03d}.{fmt}" for frame in frames]
     with staged_out(target, overwrite=overwrite) as work:
         for name, mesh in zip(names, meshes):
+            path = confined(work, name, what="re-synthesised file name")
             if fmt == "obj":
-                write_obj(work / name, mesh, model.uv_grid, model.faces)
+                write_obj(path, mesh, model.uv_grid, model.faces)
             else:
-                write_ply(work / name, mesh, model.faces)
+                write_ply(path, mesh, model.faces)
     return [target / name for name in names[:len(meshes)]], report
+
+
+def _file_stem(store, sequence_id: str) -> str:
+    """The sequence's folder name, the stem of its files, once the catalogue
+    row checks out (a tampered ``sequence_id`` such as ``a/../../x`` must
+    never become a path: :func:`d3dfacs.store.schema.sequence_name_problem`)."""
+    from ..store.schema import sequence_name_problem
+    sequences = store.table("sequences")
+    row = sequences[sequences["sequence_id"] == sequence_id]
+    if row.empty:
+        raise ParameterError(f"no sequence {sequence_id!r} in {store.url}")
+    problem = sequence_name_problem(sequence_id, row.iloc[0]["subject"], row.iloc[0]["folder"])
+    if problem is not None:
+        raise StoreError(f"{store.url}: catalog sequences: {problem}")
+    return str(row.iloc[0]["folder"])
 
 
 def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float = 1.0,

@@ -44,7 +44,7 @@ from .codecs import (MESH_CODEC, TARGET_CHUNK_BYTES, TEXTURE_CODEC, crc_matches,
                      default_chunks, default_compressor, with_checksum)
 from .conditional import ConditionalMixin
 from .gc import KEEP_VERSIONS, GcMixin
-from .locks import LOCK_NAMES, LOCK_TIMEOUT_S, LockMixin, describe_holder
+from .locks import LOCK_NAMES, LOCK_TIMEOUT_S, LockMixin, describe_holder, is_lock_file
 from .paths import (S3_DEFAULTS, _join, _now, check_relative_path,
                     effective_storage_options)
 
@@ -124,8 +124,8 @@ class Store(CatalogueMixin, LockMixin, ConditionalMixin, ArrayMixin, GcMixin):
                              "pass exist_ok=True to open it")
         if fs.exists(root) and fs.isdir(root) and fs.ls(root, detail=False):
             leftovers = {p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(root, detail=False)}
-            if not leftovers <= {"zarr", "catalog", *LOCK_NAMES,
-                                 *(f"{name}.guard" for name in LOCK_NAMES), CURRENT_GUARD}:
+            if not all(is_lock_file(n) or n in ("zarr", "catalog", CURRENT_GUARD)
+                       for n in leftovers):
                 raise StoreError(f"{url}: folder is not empty and is not a d3dfacs store "
                                  f"(holds {sorted(leftovers)[:5]})")
         fs.makedirs(_join(root, "catalog"), exist_ok=True)

@@ -67,6 +67,64 @@ class _FreshPrefixStore(_RecordingMixin, zarr.storage.FsspecStore):
             await super().delete_dir(prefix)
 
 
+class _InventoryMixin:
+    """A zarr store for reading that judges a missing chunk by its prefix's
+    inventory (issue 26): zarr reads an absent chunk as the fill value (it
+    never stores chunks equal to it), so a chunk deleted from a finished
+    prefix would read as zeros. A key the enclosing prefix's ``objects``
+    attribute lists (:meth:`ArrayMixin.finish_prefix`) but that is gone is a
+    :class:`StoreError` naming it; a key it does not list is a fill-value
+    chunk, as zarr reads it. Inventories are cached (a finished prefix never
+    changes); only missing keys pay for the lookup."""
+
+    def _start_inventories(self) -> None:
+        self._inventories: dict[str, frozenset | None] = {}
+
+    async def get(self, key, prototype=None, byte_range=None):
+        value = await super().get(key, prototype, byte_range)
+        if value is None and not key.endswith("zarr.json"):
+            where = await self._listing_prefix(key, prototype)
+            if where is not None:
+                raise StoreError(f"zarr/{key}: chunk is missing, but its prefix's inventory "
+                                 f"(zarr/{where}) lists it: deleted after the write; "
+                                 "run 'd3dfacs check --repair STORE'")
+        return value
+
+    async def _listing_prefix(self, key: str, prototype) -> str | None:
+        """The nearest folder above ``key`` whose group inventory lists it."""
+        import json
+        from zarr.core.buffer import default_buffer_prototype
+        parts = key.split("/")
+        for cut in range(len(parts) - 1, 0, -1):
+            folder = "/".join(parts[:cut])
+            if folder not in self._inventories:
+                raw = await super().get(f"{folder}/zarr.json", prototype or default_buffer_prototype())
+                listed = None
+                try:
+                    attrs = json.loads(raw.to_bytes()).get("attributes", {}) if raw else {}
+                    if isinstance(attrs.get("objects"), list):
+                        listed = frozenset(attrs["objects"])
+                except (ValueError, UnicodeDecodeError, AttributeError):
+                    listed = None
+                self._inventories[folder] = listed
+            listed = self._inventories[folder]
+            if listed is not None:
+                return folder if "/".join(parts[cut:]) in listed else None
+        return None
+
+
+class _LocalReadStore(_InventoryMixin, zarr.storage.LocalStore):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._start_inventories()
+
+
+class _FsspecReadStore(_InventoryMixin, zarr.storage.FsspecStore):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._start_inventories()
+
+
 def chunk_array_dir(key: str) -> str:
     """The array folder of a chunk key, relative like the key (zarr v3's
     default encoding: ``<array>/c/0/1``, or ``<array>/c`` for a 0-d array)."""
@@ -101,8 +159,8 @@ class ArrayMixin:
         if self.is_local:
             import os
             os.makedirs(path, exist_ok=True) if not read_only else None
-            return zarr.storage.LocalStore(path, read_only=read_only)
-        return zarr.storage.FsspecStore.from_url(
+            return _LocalReadStore(path, read_only=read_only)
+        return _FsspecReadStore.from_url(
             self._url(path), storage_options=effective_storage_options(self.url, self.storage_options)
             or None, read_only=read_only)
 
@@ -215,6 +273,14 @@ class ArrayMixin:
         except KeyError:
             return False
         return isinstance(group, zarr.Group) and bool(group.attrs.get("complete"))
+
+    def prefix_damage(self, prefix: str) -> str | None:
+        """Why ``prefix`` is not what :meth:`finish_prefix` recorded (not
+        complete, an inventory object gone, a chunk whose bytes changed), or
+        None when it is intact. Reads every checksummed chunk's bytes (no decoding)."""
+        from .integrity import prefix_damage
+        prefix = check_relative_path(prefix, "array prefix", self.url)
+        return prefix_damage(self.fs, self.path("zarr", prefix))
 
     def _refuse_named(self, prefix: str, action: str) -> None:
         if _overlaps(prefix, self.named_prefixes()):

@@ -61,7 +61,7 @@ from .subset import PARENT_ATTR, holds_raw
 from ..names import DONE, NAME_RULE, is_step
 from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
 from .arrays import chunk_array_dir
-from .codecs import chunk_crc, crc_matches, ends_with_crc32c
+from .integrity import damaged_chunks, missing_objects
 
 QUARANTINE = "_quarantine"
 
@@ -201,17 +201,14 @@ def _prefix_problems(store: Store, prefix: str, sequence_id: str, step: str | No
     if not attrs.get("complete"):
         return [Problem("prefix_incomplete", where, "not marked complete (a writer stopped "
                         "before finishing it)", sequence_id, step)]
-    fs.invalidate_cache(base)
-    present = {p[len(base) + 1:] for p in fs.find(base)}
     problems = []
-    inventory = attrs.get("objects")
-    if isinstance(inventory, list):
-        missing = sorted(set(inventory) - present)
-        if missing:
-            problems.append(Problem("missing_object", f"{where}/{missing[0]}",
-                                    f"{len(missing)} object(s) of the prefix's inventory are "
-                                    f"gone: {', '.join(missing[:5])}", sequence_id, step))
-    for key in sorted(k for k in present if k.endswith("zarr.json")):
+    missing = missing_objects(fs, base, attrs)
+    if missing:
+        problems.append(Problem("missing_object", f"{where}/{missing[0]}",
+                                f"{len(missing)} object(s) of the prefix's inventory are "
+                                f"gone: {', '.join(missing[:5])}", sequence_id, step))
+    fs.invalidate_cache(base)
+    for key in sorted(p[len(base) + 1:] for p in fs.find(base) if p.endswith("zarr.json")):
         problem = _array_metadata_problem(fs, base, key, where)
         if problem is not None:
             problem.sequence_id, problem.step = sequence_id, step
@@ -219,46 +216,13 @@ def _prefix_problems(store: Store, prefix: str, sequence_id: str, step: str | No
     if deep and not problems:
         crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
         checksummed: dict[str, bool] = {}
-        problems += _crc_problems(store, base, where, crcs, sequence_id, step, checksummed)
+        problems += [Problem("unreadable_chunk", f"{where}/{key}", reason, sequence_id, step)
+                     for key, reason in damaged_chunks(fs, base, attrs, checksummed)]
         # Decoded: every array whose chunks no real CRC covers (no crc32c
         # codec: the recorded "CRC" of stores before issue 26 is its last 4 bytes).
         covered = {key for key in crcs if checksummed.get(chunk_array_dir(key))}
         problems += _deep_problems(store, prefix, sequence_id, step, checked=covered)
     return problems
-
-
-def _crc_problems(store: Store, base: str, where: str, crcs: Mapping, sequence_id,
-                  step, checksummed: dict | None = None) -> list[Problem]:
-    """Each recorded chunk: its bytes against its own CRC-32C trailer (a bit
-    flip) and that trailer against the one recorded at write (a swap).
-    ``checksummed`` is filled with array folder -> ends with crc32c."""
-    problems = []
-    checksummed = {} if checksummed is None else checksummed
-    for key, recorded in sorted(crcs.items()):
-        array_dir = chunk_array_dir(key)
-        if array_dir not in checksummed:
-            checksummed[array_dir] = _ends_with_crc32c(store.fs, _join(base, array_dir, "zarr.json"))
-        try:
-            data = store.fs.cat_file(_join(base, key))
-        except FileNotFoundError:
-            continue  # reported as missing_object
-        if checksummed[array_dir] and not crc_matches(data):
-            problems.append(Problem("unreadable_chunk", f"{where}/{key}",
-                                    "bytes do not match their CRC-32C (bit rot or tampering)",
-                                    sequence_id, step))
-        elif chunk_crc(data) != recorded:
-            problems.append(Problem("unreadable_chunk", f"{where}/{key}",
-                                    f"CRC {chunk_crc(data)} is not the {recorded} recorded when "
-                                    "the prefix was written (a swapped or replaced chunk)",
-                                    sequence_id, step))
-    return problems
-
-
-def _ends_with_crc32c(fs, path: str) -> bool:
-    try:
-        return ends_with_crc32c(fs.cat_file(path))
-    except FileNotFoundError:
-        return False
 
 
 def _owned(problems: list[Problem], prefix: str) -> list[Problem]:
@@ -421,16 +385,15 @@ def _rollback_problems(store: Store, manifest: Mapping) -> list[Problem]:
 
 def _name_problems(tables: Mapping) -> list[Problem]:
     """Subject and folder values that exports would turn into paths: each must
-    be one plain name (see :func:`d3dfacs.runtime.outdir.confined`)."""
-    from ..runtime.outdir import confined
+    be one plain name, and ``sequence_id`` exactly ``subject/folder``
+    (:func:`d3dfacs.store.schema.sequence_name_problem`)."""
     problems = []
     if "sequences" not in tables:
         return problems
     for row in tables["sequences"].select(["sequence_id", "subject", "folder"]).to_pylist():
-        try:
-            confined("", row["subject"], row["folder"], what="catalogue subject/folder")
-        except StoreError as error:
-            problems.append(Problem("bad_path", "catalog: sequences", str(error),
+        problem = catalogue.sequence_name_problem(row["sequence_id"], row["subject"], row["folder"])
+        if problem is not None:
+            problems.append(Problem("bad_path", "catalog: sequences", problem,
                                     row["sequence_id"]))
     if "derived" in tables:  # steps (model names among them) reach paths and the viewer
         for row in tables["derived"].select(["sequence_id", "step"]).to_pylist():

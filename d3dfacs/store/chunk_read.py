@@ -79,8 +79,10 @@ def read_frame(array, index: int) -> np.ndarray:
     path = folder / key
     try:
         data = path.read_bytes()
-    except FileNotFoundError:  # never written: all fill value, as zarr reads it
-        return np.full(array.shape[1:], array.metadata.fill_value, array.dtype)
+    except FileNotFoundError:
+        # Never written (all fill value), or deleted: zarr's read asks the
+        # store, which judges by the prefix's inventory (store.arrays).
+        return np.asarray(array[index])
     value = prototype.buffer.from_bytes(data)
     try:
         for codec, spec in steps:

@@ -37,6 +37,20 @@ LOCK_NAMES = (".lock", ".run.lock")
 _UNREADABLE = {"host": "?", "pid": None, "command": "?", "time": "?", "unreadable": True}
 
 
+def _temporary_name(path: str) -> str:
+    """Where :meth:`LockMixin._write_local` writes a lock before its rename."""
+    return f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+
+
+def is_lock_file(name: str) -> bool:
+    """Whether a store's top-level ``name`` is a lock, its guard, or a lock's
+    temporary file (``.lock.<pid>.<8 hex>.tmp``: a concurrent writer's, live)."""
+    import re
+    return name in LOCK_NAMES or any(
+        name == f"{lock}.guard" or re.fullmatch(re.escape(lock) + r"\.\d+\.[0-9a-f]{8}\.tmp", name)
+        for lock in LOCK_NAMES)
+
+
 def describe_holder(holder: Mapping) -> str:
     if holder.get("unreadable"):
         return "an empty or unreadable lock"
@@ -146,7 +160,7 @@ class LockMixin:
 
     @staticmethod
     def _write_local(path: str, data: bytes) -> None:
-        temporary = f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+        temporary = _temporary_name(path)
         try:
             with open(temporary, "wb") as f:
                 f.write(data)

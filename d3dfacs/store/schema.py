@@ -183,7 +183,29 @@ def conform(name: str, data: "pa.Table | pd.DataFrame | Iterable[Mapping]") -> p
                 zero_copy_only=False))[0])
             raise SchemaError(f"table {name!r}: column {column!r} has {nulls} null "
                               f"value(s), first at row {row}; it is required")
+    if name == "sequences":
+        for row in table.select(["sequence_id", "subject", "folder"]).to_pylist():
+            problem = sequence_name_problem(row["sequence_id"], row["subject"], row["folder"])
+            if problem is not None:
+                raise SchemaError(f"table 'sequences': {problem}")
     return table
+
+
+def sequence_name_problem(sequence_id: str, subject: str, folder: str) -> str | None:
+    """Why a ``sequences`` row's names are unsafe (None if they are not):
+    ``subject`` and ``folder`` must each be one plain path component (they
+    become file and folder names in exports, see
+    :func:`d3dfacs.runtime.outdir.confined`), and ``sequence_id`` must be
+    exactly ``subject/folder`` (code that splits it builds paths from it)."""
+    from ..runtime.outdir import confined
+    try:
+        confined("", subject, folder, what="catalogue subject/folder")
+    except StoreError as error:
+        return str(error)
+    if sequence_id != f"{subject}/{folder}":
+        return (f"sequence_id {sequence_id!r} is not subject/folder "
+                f"({subject!r}/{folder!r}); refused")
+    return None
 
 
 def _cast_column(table: str, field: pa.Field, values: Any) -> pa.ChunkedArray:

@@ -1,0 +1,88 @@
+"""Is a finished array prefix still what was written? One judgement, shared
+by ``d3dfacs check`` (every problem, named) and a re-ingest (which rewrites
+a damaged prefix instead of calling it "unchanged").
+
+A finished prefix's group records its inventory (``objects``: every key
+under it) and the CRC-32C trailer of each checksummed chunk (``crc32c``),
+see :meth:`d3dfacs.store.arrays.ArrayMixin.finish_prefix`. A prefix is
+intact when every listed object is there, and each recorded chunk's bytes
+match their own CRC (no bit flip) and the CRC recorded at write (no swap).
+"""
+from __future__ import annotations
+
+import json
+from typing import Iterator, Mapping
+
+from .codecs import chunk_crc, crc_matches, ends_with_crc32c
+from .paths import _join
+
+
+def chunk_damage(data: bytes, recorded: int | None, checksummed: bool) -> str | None:
+    """Why a chunk's bytes are not the ones written (None if they are).
+
+    ``checksummed``: its array's codec chain ends with ``crc32c``, so its
+    last 4 bytes are a CRC of the rest (else only ``recorded`` is compared).
+    """
+    if checksummed and not crc_matches(data):
+        return "bytes do not match their CRC-32C (bit rot or tampering)"
+    if recorded is not None and chunk_crc(data) != recorded:
+        return (f"CRC {chunk_crc(data)} is not the {recorded} recorded when the prefix "
+                "was written (a swapped or replaced chunk)")
+    return None
+
+
+def group_attrs(fs, base: str) -> dict | None:
+    """The attributes of the group at ``base`` (None if missing or not JSON)."""
+    try:
+        meta = json.loads(fs.cat_file(_join(base, "zarr.json")))
+    except (FileNotFoundError, ValueError, UnicodeDecodeError):
+        return None
+    return meta.get("attributes", {}) if isinstance(meta, dict) else None
+
+
+def missing_objects(fs, base: str, attrs: Mapping) -> list[str]:
+    """Keys the prefix's inventory lists that are gone, sorted."""
+    inventory = attrs.get("objects")
+    if not isinstance(inventory, list):
+        return []
+    fs.invalidate_cache(base)
+    present = {p[len(base) + 1:] for p in fs.find(base)}
+    return sorted(set(inventory) - present)
+
+
+def damaged_chunks(fs, base: str, attrs: Mapping,
+                   checksummed: dict | None = None) -> Iterator[tuple[str, str]]:
+    """``(key, reason)`` of each recorded chunk whose bytes changed (a missing
+    one is left to :func:`missing_objects`). ``checksummed`` is filled with
+    array folder -> ends with crc32c."""
+    from .arrays import chunk_array_dir
+    crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
+    checksummed = {} if checksummed is None else checksummed
+    for key, recorded in sorted(crcs.items()):
+        array_dir = chunk_array_dir(key)
+        if array_dir not in checksummed:
+            try:
+                checksummed[array_dir] = ends_with_crc32c(
+                    fs.cat_file(_join(base, array_dir, "zarr.json")))
+            except FileNotFoundError:
+                checksummed[array_dir] = False
+        try:
+            data = fs.cat_file(_join(base, key))
+        except FileNotFoundError:
+            continue
+        reason = chunk_damage(data, recorded, checksummed[array_dir])
+        if reason is not None:
+            yield key, reason
+
+
+def prefix_damage(fs, base: str) -> str | None:
+    """One line saying why the prefix at ``base`` is not intact, or None."""
+    attrs = group_attrs(fs, base)
+    if attrs is None or not attrs.get("complete"):
+        return "missing or not marked complete"
+    missing = missing_objects(fs, base, attrs)
+    if missing:
+        return f"{len(missing)} object(s) of its inventory are gone ({missing[0]})"
+    for key, reason in damaged_chunks(fs, base, attrs):
+        return f"{key}: {reason}"
+    return None
