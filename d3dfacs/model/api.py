@@ -60,6 +60,7 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
         output and not ``overwrite`` (raised before any work).
     """
     target = check_out(out_dir, overwrite=overwrite)
+    stem = _file_stem(store, sequence_id)  # before any work: a tampered id is refused
     from ..io.obj import write_obj
     from ..io.ply import write_ply
     full_model = open_model(store, model_name)
@@ -71,7 +72,6 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
     meshes = resynthesise(model, b_t)
     frames = store.table("frames")
     frames = frames[frames["sequence_id"] == sequence_id].sort_values("frame_index")["frame"]
-    stem = _file_stem(store, sequence_id)
     derived = store.table("derived")
     row = derived[(derived["sequence_id"] == sequence_id) & (derived["step"] == aligned_step)
                   & (derived["status"] == DONE)]

@@ -183,11 +183,6 @@ def conform(name: str, data: "pa.Table | pd.DataFrame | Iterable[Mapping]") -> p
                 zero_copy_only=False))[0])
             raise SchemaError(f"table {name!r}: column {column!r} has {nulls} null "
                               f"value(s), first at row {row}; it is required")
-    if name == "sequences":
-        for row in table.select(["sequence_id", "subject", "folder"]).to_pylist():
-            problem = sequence_name_problem(row["sequence_id"], row["subject"], row["folder"])
-            if problem is not None:
-                raise SchemaError(f"table 'sequences': {problem}")
     return table
 
 
@@ -369,10 +364,19 @@ def sequence_record(subject: str, folder: str, combo: FacsCombo, *, frame_number
         The frame numbers from the file names, ascending.
     array_prefix, content_hash, source, peak_frame, format, ingested_at
         Stored as given (``ingested_at`` defaults to now).
+
+    Raises
+    ------
+    SchemaError
+        No frames, or a subject or folder that is not one plain name
+        (:func:`sequence_name_problem`): rows are checked where they are made.
     """
     frames = np.asarray(frame_numbers, dtype=np.int64)
     if frames.size == 0:
         raise SchemaError(f"sequence {subject}/{folder}: no frames")
+    problem = sequence_name_problem(f"{subject}/{folder}", subject, folder)
+    if problem is not None:
+        raise SchemaError(f"sequence {subject!r}/{folder!r}: {problem}")
     lo, hi = au_mask(combo.numbers)
     return {
         "sequence_id": f"{subject}/{folder}", "subject": subject, "folder": folder,

@@ -1,0 +1,184 @@
+"""Issue 26, items 5-9: each test fails on the code before the fix.
+
+Oracles: the bytes and values read before the damage (planted truth), real
+deletions and bit flips of chunk files, real concurrent processes, and the
+fuzz oracles fed a reader whose faces are planted off by one.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d3dfacs.errors import StoreError
+from d3dfacs.ingest.ingest_raw import ingest
+from d3dfacs.store import Store
+from d3dfacs.store import schema as catalogue
+from d3dfacs.store.check import check_store
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_corpus, tmp_path_factory):
+    url = tmp_path_factory.mktemp("rel26") / "store"
+    ingest(tiny_corpus, url, workers=1, progress=False)
+    return url
+
+
+@pytest.fixture()
+def store_copy(reference, tmp_path):
+    path = tmp_path / "store"
+    shutil.copytree(reference, path)
+    return path
+
+
+SEQUENCE = "Eva/1"  # of the tiny corpus
+
+
+def _prefix(url, sequence_id=SEQUENCE) -> str:
+    sequences = Store.open(url).table("sequences").set_index("sequence_id")
+    return sequences.at[sequence_id, "array_prefix"]
+
+
+def _tamper(store: Store, name: str, table) -> None:
+    """A catalogue version written by hand (bypassing ``commit``), as an
+    attacker editing files would, with a correct SHA-256."""
+    base = store._read_current()
+    version = base["version"] + 1
+    tables = {n: dict(base["tables"][n]) for n in catalogue.TABLE_NAMES}
+    tables[name] = store._write_table(version, name, catalogue.conform(name, table))
+    store._publish(catalogue.make_manifest(version, tables, message="tampered"))
+
+
+# -- item 5: a deleted chunk is an error on read; a re-ingest sees damage ----------------
+
+def test_deleted_chunk_is_an_error_on_read_not_zeros(store_copy):
+    """Before: the array read as zeros, no error."""
+    prefix = _prefix(store_copy)
+    store = Store.open(store_copy)
+    assert np.any(store.open_array(f"{prefix}/vertices_mm")[...] != 0)
+    (store_copy / "zarr" / prefix / "vertices_mm" / "c" / "0" / "0").unlink()
+    for reader in (Store.open(store_copy), Store.open(store_copy, mode="r+")):
+        with pytest.raises(StoreError, match="inventory") as info:
+            reader.open_array(f"{prefix}/vertices_mm")[...]
+        assert "vertices_mm/c/0/0" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_deleted_frame_chunk_is_an_error_in_the_fast_frame_reader(store_copy):
+    """The per-frame reader (store.chunk_read) judges the same way."""
+    from d3dfacs.store.chunk_read import read_frame
+    store = Store.open(store_copy)
+    prefix = _prefix(store_copy)
+    texture = store.open_array(f"{prefix}/texture")
+    chunks = sorted((store_copy / "zarr" / prefix / "texture" / "c").rglob("*"))
+    chunks = [c for c in chunks if c.is_file()]
+    assert np.any(read_frame(texture, 0) != 0)
+    for chunk in chunks:
+        chunk.unlink()
+    with pytest.raises(StoreError, match="inventory"):
+        read_frame(Store.open(store_copy).open_array(f"{prefix}/texture"), 0)
+
+
+def test_chunk_never_written_still_reads_as_fill_value(tmp_path):
+    """Zarr does not store chunks equal to the fill value: not listed, not an error."""
+    store = Store.create(tmp_path / "store")
+    prefix = store.new_array_prefix("a/b", "raw", "k")
+    data = np.zeros((4, 3), np.float32)
+    data[2:] = 5.0
+    store.write_arrays(prefix, {"x": (data, ("i", "j"), {})}, chunks={"x": (2, 3)})
+    assert not (tmp_path / "store" / "zarr" / prefix / "x" / "c" / "0").exists()
+    np.testing.assert_array_equal(Store.open(tmp_path / "store").open_array(f"{prefix}/x")[...], data)
+
+
+@pytest.mark.parametrize("damage", ["flip", "delete"])
+def test_reingest_after_damage_rewrites_the_sequence(store_copy, tiny_corpus, damage):
+    """Before: 'unchanged', and the damage stayed."""
+    prefix = _prefix(store_copy)
+    expected = Store.open(store_copy).open_array(f"{prefix}/vertices_mm")[...]
+    chunk = store_copy / "zarr" / prefix / "vertices_mm" / "c" / "0" / "0"
+    if damage == "flip":
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0x10
+        chunk.write_bytes(bytes(data))
+    else:
+        chunk.unlink()
+    report = ingest(tiny_corpus, store_copy, workers=1, progress=False)
+    assert report.ingested == [SEQUENCE] and len(report.unchanged) == 5
+    new_prefix = _prefix(store_copy)
+    assert new_prefix != prefix
+    np.testing.assert_array_equal(
+        Store.open(store_copy).open_array(f"{new_prefix}/vertices_mm")[...], expected)
+    assert check_store(store_copy, deep=True).ok
+
+
+# -- item 6: sequence_id must be subject/folder ----------------------------------------
+
+def test_tampered_sequence_id_is_flagged_by_check_and_refused_by_resynthesise(store_copy, tmp_path):
+    """Before: check said OK; resynthesise wrote OBJ files above --out."""
+    from d3dfacs.model.api import resynthesise_sequence
+    store = Store.open(store_copy, mode="r+")
+    evil = "Eva/../../../../x"
+    for name in ("sequences", "frames"):
+        table = store.table(name)
+        table.loc[table["sequence_id"] == SEQUENCE, "sequence_id"] = evil
+        _tamper(store, name, table)
+    report = check_store(store_copy)
+    bad = [p for p in report.problems if p.kind == "bad_path"]
+    assert len(bad) == 1 and "is not subject/folder" in bad[0].detail
+    out = tmp_path / "a" / "b" / "c" / "d" / "out"
+    out.parent.mkdir(parents=True)
+    with pytest.raises(StoreError, match="is not subject/folder"):
+        resynthesise_sequence(Store.open(store_copy), "any", evil, out)
+    assert not [p for p in tmp_path.rglob("*.obj")]
+
+
+def test_sequence_rows_with_unsafe_names_are_refused_where_made():
+    from d3dfacs.errors import SchemaError
+    from d3dfacs.facs import parse_facs
+    with pytest.raises(SchemaError, match="not a plain file or folder name"):
+        catalogue.sequence_record("Eva", "..", parse_facs("12"), frame_numbers=[0],
+                                  array_prefix="p", content_hash="h")
+
+
+# -- item 7: concurrent Store.create in real processes -----------------------------------
+
+def _create(url: str, start, results) -> None:
+    start.wait()
+    try:
+        Store.create(url, exist_ok=True)
+        results.put("ok")
+    except Exception as error:  # noqa: BLE001 - reported to the parent
+        results.put(f"{type(error).__name__}: {error}")
+
+
+def test_concurrent_creates_all_succeed(tmp_path):
+    """Before: 3 of 20 trials failed on the lock's temporary file."""
+    context = multiprocessing.get_context("fork")
+    for trial in range(10):
+        url = str(tmp_path / f"store{trial}")
+        start, results = context.Event(), context.Queue()
+        workers = [context.Process(target=_create, args=(url, start, results)) for _ in range(4)]
+        for worker in workers:
+            worker.start()
+        start.set()
+        outcomes = [results.get(timeout=120) for _ in workers]
+        for worker in workers:
+            worker.join(timeout=60)
+        assert outcomes == ["ok"] * 4, (trial, outcomes)
+        assert check_store(url).ok
+
+
+def test_lock_temporary_file_is_a_store_leftover(tmp_path):
+    """The deterministic core of the race: a live writer's lock temp file."""
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / ".lock.12345.0a1b2c3d.tmp").write_bytes(b"")
+    Store.create(tmp_path / "s")
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "notes.tmp").write_bytes(b"")
+    with pytest.raises(StoreError, match="not a d3dfacs store"):
+        Store.create(tmp_path / "t")
