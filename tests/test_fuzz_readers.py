@@ -1,9 +1,11 @@
 """Fuzzing: every raw-format reader either parses or raises the project's own
 error with a message -- never an IndexError, MemoryError, numpy ValueError,
 numba error or a hang -- and what it parses agrees with an independent
-decoding where one exists: Pillow for BMP, trimesh for PLY, a plain
-``v x y z`` line reading for OBJ vertices and a plain number reading for
-``.pts``. File names are fuzzed too (arbitrary bytes, huge frame numbers)
+decoding where one exists: Pillow for BMP, trimesh for PLY (vertices and
+the vertices faces use; every face index in range), a plain line reading
+for OBJ (vertices, UVs, faces and UV faces, fan-triangulated) and a plain
+number reading for ``.pts``; ``test_planted_face_bug_is_caught`` shows the
+face oracles fail a reader whose faces are off by one. File names are fuzzed too (arbitrary bytes, huge frame numbers)
 against a bytes-level regular expression.
 
 Inputs are mutations of small valid files (truncation, byte flips, inserted
@@ -253,8 +255,9 @@ def test_fuzz_read_ply(data):
 
 
 def check_ply_against_oracle(mesh, data: bytes) -> None:
-    """Every face index inside the vertex table, and vertices and faces
-    equal to trimesh's decoding where trimesh reads the same counts."""
+    """Every face index inside the vertex table, and vertices (and the
+    vertices the faces use) equal to trimesh's decoding where trimesh reads
+    the same counts."""
     faces = np.asarray(mesh.faces, dtype=np.int64)
     assert faces.size == 0 or 0 <= faces.min() <= faces.max() < len(mesh.vertices)
     other = _trimesh_ply(data)
@@ -262,9 +265,11 @@ def check_ply_against_oracle(mesh, data: bytes) -> None:
     if vertices is not None and len(vertices) == len(mesh.vertices):
         np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
                                    np.asarray(vertices, dtype=np.float64), rtol=1e-6)
+        # trimesh triangulates polygons its own way (a quad's other diagonal):
+        # the vertices the faces use are compared, not the triangles.
         other_faces = np.asarray(getattr(other, "faces", np.zeros((0, 3))), dtype=np.int64)
         if len(other_faces) == len(faces):
-            np.testing.assert_array_equal(faces, other_faces)
+            np.testing.assert_array_equal(np.unique(faces), np.unique(other_faces))
 
 
 def _pts_plainly(data: bytes) -> np.ndarray:
@@ -391,3 +396,19 @@ def test_bmp_header_claiming_100000_squared_refused_before_allocation(tmp_path):
         tracemalloc.stop()
     assert "absurd.bmp" in str(info.value) and "100000x100000" in str(info.value)
     assert peak < 1_000_000  # the decoded image would be 30 GB
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply"])
+def test_planted_face_bug_is_caught(fmt):
+    """Fault injection of the oracle: a reader returning every face index
+    plus one (what the vertex-only oracles let pass) fails the check."""
+    import dataclasses
+    reader, check = {"obj": (read_obj, check_obj_against_oracle),
+                     "ply": (read_ply, check_ply_against_oracle)}[fmt]
+    for data in VALID[fmt]:
+        mesh = reader(data)
+        check(mesh, data)  # the real reader passes
+        field = "faces_v" if fmt == "obj" else "faces"
+        broken = dataclasses.replace(mesh, **{field: getattr(mesh, field) + 1})
+        with pytest.raises(AssertionError):
+            check(broken, data)

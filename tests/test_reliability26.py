@@ -182,3 +182,50 @@ def test_lock_temporary_file_is_a_store_leftover(tmp_path):
     (tmp_path / "t" / "notes.tmp").write_bytes(b"")
     with pytest.raises(StoreError, match="not a d3dfacs store"):
         Store.create(tmp_path / "t")
+
+
+# -- item 9: smaller caveats -------------------------------------------------------------
+
+@pytest.fixture()
+def raw_copy(tiny_corpus, tmp_path):
+    path = tmp_path / "raw"
+    shutil.copytree(tiny_corpus, path)
+    return path
+
+
+def _errors(url) -> list[str]:
+    from d3dfacs.ingest.ingest_raw import format_error
+    return [format_error(row) for row in Store.open(url).table("ingest_errors").to_dict("records")]
+
+
+def test_hidden_and_private_subject_folders_are_named_in_a_warning(raw_copy, tmp_path):
+    """Before: skipped without a word."""
+    shutil.copytree(raw_copy / "Eva", raw_copy / ".Eva2")
+    shutil.copytree(raw_copy / "Eva", raw_copy / "_Eva3")
+    ingest(raw_copy, tmp_path / "store", workers=1, progress=False)
+    lines = _errors(tmp_path / "store")
+    for name in (".Eva2", "_Eva3"):
+        assert any(line.startswith("warning") and f"] {name}:" in line for line in lines), lines
+
+
+@pytest.mark.parametrize("name", ["a\nb", "a\\b"])
+def test_odd_folder_names_give_one_clear_line(raw_copy, tmp_path, name):
+    """Before: a newline split the error over two lines; a backslash gave a
+    cryptic error from deep inside the write."""
+    shutil.copytree(raw_copy / "Eva", raw_copy / name)
+    report = ingest(raw_copy, tmp_path / "store", workers=1, progress=False)
+    lines = [line for line in _errors(tmp_path / "store") if "folder name holds" in line]
+    assert len(lines) == 1 and "\n" not in lines[0] and "rename it" in lines[0]
+    assert repr(name[1])[1:-1] in lines[0]
+    assert len(report.ingested) == 6  # the others are untouched
+    assert "\n" not in "".join(line for line in report.summary().splitlines() if "holds" in line)
+
+
+def test_non_utf8_subjects_csv_is_one_line_naming_file_and_byte(raw_copy, tmp_path):
+    """Before: decoded with replacement characters, no warning."""
+    (raw_copy / "subjects.csv").write_bytes(b"subject,facs_expert,sex,age\nEva,true,F,3\xe90\n")
+    ingest(raw_copy, tmp_path / "store", workers=1, progress=False)
+    lines = [line for line in _errors(tmp_path / "store") if "subjects.csv" in line]
+    offset = (b"subject,facs_expert,sex,age\nEva,true,F,3\xe90\n").index(b"\xe9")
+    assert len(lines) == 1 and "not UTF-8" in lines[0] and "0xe9" in lines[0]
+    assert f"(byte {offset})" in lines[0]

@@ -124,7 +124,14 @@ def format_error(row: dict) -> str:
         where += f":{int(line)}"
     elif byte is not None and not pd.isna(byte):
         where += f" (byte {int(byte)})"
-    return f"{row['severity']:7s} [{row['stage']}] {where}: {row['reason']}"
+    return one_line(f"{row['severity']:7s} [{row['stage']}] {where}: {row['reason']}")
+
+
+def one_line(text: str) -> str:
+    """``text`` with control characters (a newline in a file name) escaped,
+    so that one error stays one line."""
+    return "".join(c if c == "\t" or (ord(c) >= 32 and ord(c) != 127)
+                   else repr(c)[1:-1] for c in str(text))
 
 
 @dataclass
@@ -239,6 +246,17 @@ def printable_name(path: "str | os.PathLike") -> str | None:
     return None
 
 
+def _unsafe_name(name: str) -> str | None:
+    """Why a subject or sequence folder name cannot be a catalogue name
+    (a backslash, a control character such as a newline), or None."""
+    bad = sorted({c for c in name if c == "\\" or ord(c) < 32 or ord(c) == 127})
+    if not bad:
+        return None
+    shown = ", ".join(repr(c) for c in bad)
+    return (f"folder name holds {shown}: names become file names in exports and must be "
+            "plain (no backslash or control characters); skipped, rename it to ingest it")
+
+
 def escapes(path: Path, raw: Path) -> Path | None:
     """Where ``path`` really is, if that is outside the RAW tree ``raw``
     (through a symlink, ``..`` or an absolute path), else ``None``."""
@@ -318,9 +336,16 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
     if linked_out is not None:
         errors.append(_error_row(f"links outside the RAW tree (to {linked_out}); not read, "
                                  "using the packaged table", "subjects", path="subjects.csv"))
+    text = None
     if path.exists() and linked_out is None:
-        source, text = "subjects.csv", path.read_text(encoding="utf-8", errors="replace")
-    else:
+        data = path.read_bytes()
+        try:
+            source, text = "subjects.csv", data.decode("utf-8-sig")
+        except UnicodeDecodeError as error:
+            errors.append(_error_row(f"not UTF-8 (byte 0x{data[error.start]:02x}); not read, "
+                                     "using the packaged table; save it as UTF-8", "subjects",
+                                     path="subjects.csv", byte=error.start))
+    if text is None:
         source = PACKAGED_SUBJECTS
         text = resources.files("d3dfacs.catalog").joinpath("d3dfacs_subjects.csv").read_text()
     rows = []
@@ -416,14 +441,21 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
     specs, quarantined, seen = [], [], set()
     mesh_ext = "ply" if format == "flame-ply" else "obj"
     exts = {mesh_ext} | ({"bmp"} if format == "obj" else set())
-    subject_dirs = sorted(p for p in raw.iterdir() if p.is_dir() and p.name not in RESERVED_DIRS
-                          and not p.name.startswith((".", "_")))
+    folders = sorted(p for p in raw.iterdir() if p.is_dir() and p.name not in RESERVED_DIRS)
+    subject_dirs = [p for p in folders if not p.name.startswith((".", "_"))]
+    errors += [_error_row("folder name starts with '.' or '_' (hidden or private): not read "
+                          "as a subject; rename it to ingest it", "layout",
+                          path=printable_name(p.name) or p.name, severity="warning")
+               for p in folders if p.name.startswith((".", "_"))]
     known_subjects = set(subjects["subject"])
     for subject_dir in subject_dirs:
         subject = subject_dir.name
         if printable_name(subject) is not None:
             errors.append(_error_row("subject folder name is not UTF-8; skipped", "layout",
                                      path=printable_name(subject)))
+            continue
+        if _unsafe_name(subject):
+            errors.append(_error_row(_unsafe_name(subject), "layout", path=subject))
             continue
         target = escapes(subject_dir, raw)
         if target is not None:  # never list, let alone read, what is outside RAW
@@ -441,6 +473,11 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
                 continue
             sequence_id = f"{subject}/{folder}"
             seen.add((subject, folder))
+            if _unsafe_name(folder):
+                errors.append(_error_row(_unsafe_name(folder), "layout", path=sequence_id,
+                                         sequence_id=sequence_id))
+                quarantined.append(sequence_id)
+                continue
             problems: list[dict] = []
             target = escapes(folder_dir, raw)
             if target is not None:
