@@ -229,3 +229,122 @@ def test_non_utf8_subjects_csv_is_one_line_naming_file_and_byte(raw_copy, tmp_pa
     offset = (b"subject,facs_expert,sex,age\nEva,true,F,3\xe90\n").index(b"\xe9")
     assert len(lines) == 1 and "not UTF-8" in lines[0] and "0xe9" in lines[0]
     assert f"(byte {offset})" in lines[0]
+
+
+def test_interrupted_ingest_is_unfinished_writes_not_damage(store_copy):
+    """Before: DAMAGED ('uncatalogued') though the store is consistent. The
+    state is made as an ingest stopped before its commit leaves it: a
+    complete raw prefix no catalogue version names."""
+    store = Store.open(store_copy, mode="r+")
+    prefix = store.new_array_prefix("Zed/12", "raw", "0123456789abcdef")
+    store.write_arrays(prefix, {"frames": (np.arange(3, dtype=np.int32), ("frame",), {})})
+    report = check_store(store_copy)
+    assert report.ok, report.summary()
+    assert any("unfinished writes" in note and "Zed/12" in note and "d3dfacs ingest" in note
+               for note in report.notes)
+    assert "OK" in report.summary().splitlines()[1]
+
+
+def test_check_names_a_lock_holder_from_another_host_and_how_to_break_it(store_copy):
+    """Before: check said nothing; a waiter blocked until its timeout."""
+    holder = {"host": "elsewhere.example", "pid": 4242, "command": "d3dfacs run S x",
+              "time": "2026-01-02T03:04:05+00:00", "token": "t"}
+    (store_copy / ".run.lock").write_text(json.dumps(holder))
+    notes = [n for n in check_store(store_copy).notes if ".run.lock" in n]
+    assert len(notes) == 1
+    for part in ("pid 4242", "elsewhere.example", "2026-01-02T03:04:05", "ps -p 4242", "delete"):
+        assert part in notes[0], notes[0]
+    with pytest.raises(StoreError, match="ps -p 4242"):
+        with Store.open(store_copy, mode="r+").run_lock(timeout=0.2):
+            pass
+
+
+_MATERIALISE = """
+import sys, time
+from d3dfacs.runtime.outdir import staged_out
+with staged_out(sys.argv[1]) as work:
+    (work / "a.txt").write_text("x")
+    print("writing", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_rerun_removes_the_partial_folder_a_killed_run_left(tmp_path):
+    """Before: OUT.partial-* folders of killed runs stayed forever. A real
+    process is killed (SIGKILL) while it writes; a live writer's partial is kept."""
+    from d3dfacs.runtime.outdir import staged_out
+    out = tmp_path / "out"
+    killed = subprocess.Popen([sys.executable, "-c", _MATERIALISE, str(out)],
+                              stdout=subprocess.PIPE, text=True)
+    live = subprocess.Popen([sys.executable, "-c", _MATERIALISE, str(out)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert killed.stdout.readline().strip() == "writing"
+        assert live.stdout.readline().strip() == "writing"
+        killed.kill()
+        killed.wait()
+        assert len(list(tmp_path.glob("out.partial-*"))) == 2
+        with staged_out(out) as work:
+            (work / "b.txt").write_text("y")
+        left = list(tmp_path.glob("out.partial-*"))
+        assert len(left) == 1 and (left[0] / ".d3dfacs-partial").read_text().find(str(live.pid)) > 0
+        assert sorted(p.name for p in out.iterdir()) == [".d3dfacs-output", "b.txt"]
+    finally:
+        live.kill()
+        live.wait()
+
+
+@pytest.fixture()
+def viewer(store_copy):
+    import threading
+    from d3dfacs.viewer import make_server
+
+    def serve():
+        server = make_server(Store.open(store_copy), 0)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        return server
+    servers = []
+    yield lambda: servers.append(serve()) or servers[-1]
+    for server in servers:
+        server.shutdown()
+        server.server_close()
+
+
+def _get(server, path: str) -> tuple[int, bytes]:
+    import http.client
+    connection = http.client.HTTPConnection(*server.server_address, timeout=60)
+    connection.request("GET", path, headers={"Host": f"127.0.0.1:{server.server_address[1]}"})
+    response = connection.getresponse()
+    return response.status, response.read()
+
+
+def _texture_chunk(store_copy) -> Path:
+    return next(p for p in (store_copy / "zarr" / _prefix(store_copy) / "texture" / "c").rglob("*")
+                if p.is_file())
+
+
+def test_viewer_errors_carry_no_absolute_path(store_copy, viewer, tmp_path):
+    """Before: the answer named the chunk's absolute path."""
+    chunk = _texture_chunk(store_copy)
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 1
+    chunk.write_bytes(bytes(data))
+    status, body = _get(viewer(), f"/api/texture?id={SEQUENCE}&frame=0")
+    assert status == 400 and json.loads(body)["error"]
+    assert str(tmp_path).encode() not in body and b"/tmp" not in body
+
+
+def test_viewer_refuses_a_symlink_out_of_the_store_and_check_deep_flags_it(store_copy, viewer,
+                                                                           tmp_path):
+    """Before: served through the link (bytes of the target in the answer);
+    check --deep did not flag it."""
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(b"SECRET-BYTES" * 100)
+    chunk = _texture_chunk(store_copy)
+    chunk.unlink()
+    chunk.symlink_to(secret)
+    status, body = _get(viewer(), f"/api/texture?id={SEQUENCE}&frame=0")
+    assert status == 400 and b"SECRET" not in body and b"symbolic link" in body
+    assert str(tmp_path).encode() not in body
+    kinds = [p.kind for p in check_store(store_copy, deep=True).problems]
+    assert kinds == ["link_out"]

@@ -18,8 +18,12 @@ exactly as it was and no temporary sibling behind.
 from __future__ import annotations
 
 import contextlib
+import glob
+import json
 import os
+import re
 import shutil
+import socket
 import uuid
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -108,6 +112,42 @@ def _swap(partial: Path, target: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+#: In a ``NAME.partial-*`` folder while it is being filled: who fills it
+#: (``{"host", "pid"}``), so that a later run can tell a killed run's
+#: leftover from a live one's. Removed before the folder is renamed into place.
+OWNER = ".d3dfacs-partial"
+
+
+def remove_stale_partials(target: Path) -> list[Path]:
+    """Delete ``TARGET.partial-<12 hex>`` siblings left by a killed run of
+    ours: those whose :data:`OWNER` names a process on this host that is
+    gone. A live run's, another host's, and folders without the file (not
+    known to be ours) are left alone. Returns what was deleted."""
+    removed = []
+    for candidate in target.parent.glob(f"{glob.escape(target.name)}.partial-*"):
+        if not re.fullmatch(r"\.partial-[0-9a-f]{12}", candidate.name[len(target.name):]):
+            continue
+        try:
+            owner = json.loads((candidate / OWNER).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(owner, dict) and owner.get("host") == socket.gethostname() \
+                and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
+            shutil.rmtree(candidate, ignore_errors=True)
+            removed.append(candidate)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def staged_out(path: "str | os.PathLike", *, overwrite: bool = False,
                option: str = "--out") -> Iterator[Path]:
@@ -125,10 +165,13 @@ def staged_out(path: "str | os.PathLike", *, overwrite: bool = False,
         See :func:`check_out`.
     """
     target = check_out(path, overwrite=overwrite, option=option)
+    remove_stale_partials(target)
     partial = _sibling(target, "partial")
     partial.mkdir()
+    (partial / OWNER).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
     try:
         yield partial
+        (partial / OWNER).unlink()
         mark(partial)
         check_out(target, overwrite=overwrite, option=option)
         _swap(partial, target)

@@ -21,11 +21,16 @@ kind                   meaning
                        recorded at write (a swapped or replayed chunk)
 ``rollback``           ``CURRENT`` is older than a version that was once
                        current, or does not chain to its parent's SHA-256
+``link_out``           with ``deep``: a prefix, or a file in it, that is a
+                       symbolic link leading out of the store
 ``duplicate_key``      two rows of a table share its key
 ``bad_name``           a ``derived.step`` (a model's name) that is not a plain
                        name (markup or path characters: tampering)
 ``uncatalogued``       a complete raw prefix of a sequence the catalogue lacks
-                       (and has no ingest error for): a lost update
+                       (and has no ingest error for) that a catalogue version
+                       once named: a lost update. One that no version ever
+                       named is an unfinished write (an ingest stopped before
+                       its commit): a note, not damage
 =====================  =========================================================
 
 A materialised subset that left its sequences' raw arrays in its parent
@@ -61,7 +66,7 @@ from .subset import PARENT_ATTR, holds_raw
 from ..names import DONE, NAME_RULE, is_step
 from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
 from .arrays import chunk_array_dir
-from .integrity import damaged_chunks, missing_objects
+from .integrity import damaged_chunks, links_out, missing_objects
 
 QUARANTINE = "_quarantine"
 
@@ -213,6 +218,13 @@ def _prefix_problems(store: Store, prefix: str, sequence_id: str, step: str | No
         if problem is not None:
             problem.sequence_id, problem.step = sequence_id, step
             problems.append(problem)
+    if deep:
+        linked = links_out(store, prefix)
+        if linked:
+            return problems + [Problem("link_out", f"{where}/{linked[0]}".rstrip("/"),
+                                       f"{len(linked)} symbolic link(s) leading out of the "
+                                       "store (never written by d3dfacs; readers refuse them)",
+                                       sequence_id, step)]
     if deep and not problems:
         crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
         checksummed: dict[str, bool] = {}
@@ -309,6 +321,7 @@ def check_store(url, *, storage_options: Mapping | None = None,
     report.problems += problems
     report.checked["tables"] = len(TABLE_NAMES)
     store = Store(url, fs, root, "r", storage_options)
+    report.notes += store.lock_notes()
     report.problems += _rollback_problems(store, manifest)
     report.problems += _duplicate_problems(tables, manifest)
     report.problems += _name_problems(tables)
@@ -326,7 +339,9 @@ def check_store(url, *, storage_options: Mapping | None = None,
         report.problems += _owned(_prefix_problems(store, prefix, sequence_id, step, deep),
                                   prefix)
     report.checked["prefixes"] = len(prefixes)
-    report.problems += _uncatalogued_problems(store, tables)
+    lost, unfinished = _uncatalogued(store, tables)
+    report.problems += lost
+    report.notes += unfinished
     report.notes += _layout_notes(store, prefixes)
     return report
 
@@ -422,25 +437,41 @@ def _duplicate_problems(tables: Mapping, manifest: Mapping) -> list[Problem]:
     return problems
 
 
-def _uncatalogued_problems(store: Store, tables: Mapping) -> list[Problem]:
-    """Complete raw prefixes of sequences the catalogue neither lists nor explains."""
+def _uncatalogued(store: Store, tables: Mapping) -> tuple[list[Problem], list[str]]:
+    """Complete raw prefixes of sequences the catalogue neither lists nor explains.
+
+    One that some catalogue version on disk names is a lost update (a
+    problem). One that no version ever named is an unfinished write (an
+    ingest stopped between its arrays and its commit): the store is
+    consistent, so it is a note naming its cleanup, not damage.
+    """
     if "sequences" not in tables or "ingest_errors" not in tables:
-        return []
+        return [], []
     known = set(tables["sequences"].column("sequence_id").to_pylist())
     known |= {s for s in tables["ingest_errors"].column("sequence_id").to_pylist() if s}
-    problems, seen = [], set()
+    problems, unfinished, seen = [], [], set()
+    named = None
     for prefix in store.array_prefixes():
         parts = prefix.split("/")
         sequence_id = f"{parts[1]}/{parts[2]}"
         if parts[3] != "raw" or sequence_id in known or sequence_id in seen:
             continue
-        if _prefix_complete(store, prefix):
-            seen.add(sequence_id)
+        if not _prefix_complete(store, prefix):
+            continue
+        seen.add(sequence_id)
+        named = store.named_prefixes() if named is None else named
+        if prefix in named:
             problems.append(Problem("uncatalogued", f"zarr/{prefix}",
                                     "a complete ingest of this sequence is not in the catalogue "
                                     "(a lost update?); rerun 'd3dfacs ingest RAW STORE'",
                                     sequence_id))
-    return problems
+        else:
+            unfinished.append(sequence_id)
+    notes = [f"unfinished writes (not damage): {len(unfinished)} sequence(s) written but never "
+             f"committed, an ingest that stopped early ({', '.join(unfinished[:5])}); rerun "
+             "'d3dfacs ingest RAW STORE' to catalogue them, or leave them: Store.gc removes "
+             "uncommitted prefixes after its grace period"] if unfinished else []
+    return problems, notes
 
 
 def _prefix_complete(store: Store, prefix: str) -> bool:

@@ -86,3 +86,35 @@ def prefix_damage(fs, base: str) -> str | None:
     for key, reason in damaged_chunks(fs, base, attrs):
         return f"{key}: {reason}"
     return None
+
+
+def links_out(store, prefix: str) -> list[str]:
+    """Keys under ``zarr/<prefix>`` (the prefix folder itself included, as
+    ``""``) that are symbolic links resolving outside the store's folder.
+
+    The store never writes links; one leading out would let a reader (the
+    viewer, an export) serve bytes of whatever it points to. Local stores
+    only (object storage has no links): ``[]`` elsewhere.
+    """
+    import os
+    if not store.is_local:
+        return []
+    root = os.path.realpath(store.root)
+    base = store.path("zarr", prefix)
+
+    def outside(path: str) -> bool:
+        return os.path.commonpath([root, os.path.realpath(path)]) != root
+
+    found = [""] if os.path.lexists(base) and outside(base) else []
+    parts = prefix.split("/")  # a linked parent folder (sequences/<subject>) counts too
+    for cut in range(1, len(parts)):
+        if os.path.islink(store.path("zarr", *parts[:cut])) and outside(store.path("zarr", *parts[:cut])):
+            return [""]
+    if found:
+        return found
+    for folder, dirs, files in os.walk(base, followlinks=False):
+        for name in dirs + files:
+            path = os.path.join(folder, name)
+            if os.path.islink(path) and outside(path):
+                found.append(os.path.relpath(path, base))
+    return sorted(found)

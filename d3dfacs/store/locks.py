@@ -58,6 +58,19 @@ def describe_holder(holder: Mapping) -> str:
             f"({holder.get('command')!r}) since {holder.get('time')}")
 
 
+def how_to_break(holder: Mapping, where: str) -> str:
+    """What to do about a lock at ``where`` held by ``holder``, safely."""
+    if holder.get("unreadable"):
+        return (f"if no d3dfacs command is writing this store, delete {where} (an empty lock "
+                "older than the wait timeout is taken over automatically)")
+    here = holder.get("host") == socket.gethostname()
+    check = (f"'ps -p {holder.get('pid')}' on {holder.get('host')} shows no d3dfacs process "
+             f"(a pid of another program means the pid was reused)")
+    auto = " (a dead process on this host is noticed automatically)" if here else \
+        " (another host's process cannot be checked from here)"
+    return f"if {check}, delete {where}{auto}"
+
+
 def _holder_dead(holder: Mapping) -> bool:
     if holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
         return False
@@ -89,6 +102,19 @@ def _flock(path: str) -> Iterator[None]:
 class LockMixin:
     """Lock methods of :class:`d3dfacs.store.Store`."""
 
+    def lock_notes(self) -> list[str]:
+        """One line per lock file present: who holds it, since when, and how
+        to break it safely (``d3dfacs check`` prints these)."""
+        notes = []
+        for name in LOCK_NAMES:
+            holder, age = self._read_lock(self.path(name))
+            if holder is not None and not (holder.get("pid") == os.getpid()
+                                           and holder.get("host") == socket.gethostname()):
+                since = "" if age is None else f", {age:.0f} s ago"
+                notes.append(f"{name} is held by {describe_holder(holder)}{since}; "
+                             + how_to_break(holder, self._url(self.path(name))))
+        return notes
+
     @contextlib.contextmanager
     def lock(self, timeout: float = LOCK_TIMEOUT_S, poll: float = 0.05, *,
              name: str = ".lock", on_wait=None) -> Iterator[dict]:
@@ -112,8 +138,9 @@ class LockMixin:
                 told = True
             if time.monotonic() >= deadline:
                 who = "unknown holder" if current is None else describe_holder(current)
+                advice = how_to_break(current or dict(_UNREADABLE), self._url(path))
                 raise StoreError(f"{self._url(path)}: store is locked by {who}; waited "
-                                 f"{timeout:g} s. If that process is gone, delete the lock file.")
+                                 f"{timeout:g} s; {advice}")
             time.sleep(poll)
         try:
             yield holder

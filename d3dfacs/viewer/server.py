@@ -26,7 +26,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from ..errors import D3dfacsError, ParameterError
+from ..errors import D3dfacsError, ParameterError, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,31 @@ def _static(name: str) -> bytes:
     return resources.files("d3dfacs.viewer").joinpath("static", name).read_bytes()
 
 
+def _refuse_links_out(store, sequence) -> None:
+    """Never serve through a symbolic link that leads out of the store."""
+    from ..store.integrity import links_out
+    for stage, prefix in sequence.prefixes.items():
+        if links_out(store, prefix):
+            raise StoreError(f"{sequence.id}: zarr/{prefix} ({stage}) holds a symbolic link "
+                             "out of the store; refused ('d3dfacs check --deep STORE' lists it)")
+
+
+def public_message(error: Exception, store) -> str:
+    """An error's one-line text for a browser: the store's folder shown as
+    ``STORE``, any other absolute path as ``<path>``, control characters
+    escaped, at most 300 characters (no file system layout, no file bytes)."""
+    import os
+    import re
+    text = str(error)
+    for root in sorted({os.path.realpath(store.root), store.root, str(store.url)}, key=len,
+                       reverse=True):
+        if root and root not in ("/", "."):
+            text = text.replace(root, "STORE")
+    text = re.sub(r"(?<![\w.:])/(?:[^\s'\"/:,;()]+/?)+", "<path>", text)
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
 class ViewerData:
     """What the page asks for, answered from one store through its API."""
 
@@ -64,7 +89,9 @@ class ViewerData:
             raise NotFound(f"no sequence {sequence_id!r}")
         with self._lock:
             if sequence_id not in self._sequences:
-                self._sequences[sequence_id] = Sequence(self.store, sequence_id)
+                sequence = Sequence(self.store, sequence_id)
+                _refuse_links_out(self.store, sequence)
+                self._sequences[sequence_id] = sequence
             return self._sequences[sequence_id]
 
     def _array(self, sequence, stage: str, name: str):
@@ -245,9 +272,11 @@ class _Handler(BaseHTTPRequestHandler):
             if url.path.startswith("/api/"):
                 return self._api(url.path[len("/api/"):], query)
         except NotFound as error:
-            return self._json({"error": str(error)}, HTTPStatus.NOT_FOUND)
+            return self._json({"error": public_message(error, self.data.store)},
+                              HTTPStatus.NOT_FOUND)
         except (D3dfacsError, ValueError, KeyError) as error:
-            return self._json({"error": str(error)}, HTTPStatus.BAD_REQUEST)
+            return self._json({"error": public_message(error, self.data.store)},
+                              HTTPStatus.BAD_REQUEST)
         self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
 
     def _api(self, name: str, query: dict):
