@@ -3,11 +3,14 @@
 Run ``nice -n 10 .venv/bin/python benchmarks/bench_checksums.py`` (add
 ``--quick`` for smaller arrays and fewer repeats). Two parts:
 
-1. **Detection.** A tiny synthetic corpus is ingested and rasterised; then,
-   ``--flips`` times (default 150, seed 16), one random bit of one random
-   stored chunk (any array kind: texture, vertices, faces, uvs, offsets,
-   annotations, image3d, mask, coverage, ...) is flipped and
-   ``check_store(deep=True)`` is run; the flip is undone after. Also two
+1. **Detection.** A tiny synthetic corpus is ingested and taken through the
+   cheapest chain to a model (rasterise, lk, register_global, sample_meshes,
+   procrustes, build_model), so that every array kind the store writes is
+   there: texture, vertices, faces, uvs, offsets, annotations, image3d, mask,
+   coverage, registrations, Procrustes' ``mean_mm``/``vertex_weight`` and the
+   model's arrays. Then ``--flips`` times (default 300, seed 16) one random
+   bit of one stored chunk is flipped, the kinds taken in turn (every kind
+   gets its share), ``check_store(deep=True)`` is run, and the flip undone. Also two
    chunks of one array are swapped ``--swaps`` times. Printed: detected /
    trials, per array kind. Truth is planted (we flipped the bit), so a
    miss is a miss.
@@ -29,6 +32,13 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+
+
+#: The cheapest chain to a model (LK's registration only), as in
+#: ``tests/test_checksums_aggregates.py``.
+MODEL_CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
+               ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
+               ("build_model", {"method": "lk"})]
 
 
 def _chunks(store_path: Path, store) -> list[Path]:
@@ -55,18 +65,26 @@ def detection(flips: int, swaps: int, seed: int) -> None:
 
     with tempfile.TemporaryDirectory() as folder:
         raw, url = Path(folder) / "raw", Path(folder) / "store"
-        generate_corpus(raw, preset="tiny", seed=0, progress=False, n_frames=3,
+        generate_corpus(raw, preset="tiny", seed=0, progress=False, n_frames=4, subjects=2,
                         sequences=["12", "26+25"])
         ingest(raw, url, workers=1, progress=False)
-        run(Store.open(url, mode="r+"), "rasterise", executor="serial", progress=False)
+        writer = Store.open(url, mode="r+")
+        for step, params in MODEL_CHAIN:
+            assert not run(writer, step, params=params, executor="serial",
+                           progress=False).failed, step
         store = Store.open(url)
         chunks = _chunks(url, store)
         assert check_store(url, deep=True).ok
         rng = random.Random(seed)
+        by_kind: dict[str, list[Path]] = {}
+        for chunk in chunks:
+            by_kind.setdefault(_kind(chunk), []).append(chunk)
+        kinds = sorted(by_kind)
+        print(f"{len(chunks)} checksummed chunks of {len(kinds)} array kinds")
         found: dict[str, list[int]] = {}
         started = time.perf_counter()
-        for _ in range(flips):
-            chunk = rng.choice(chunks)
+        for trial in range(flips):
+            chunk = rng.choice(by_kind[kinds[trial % len(kinds)]])
             original = chunk.read_bytes()
             data = bytearray(original)
             bit = rng.randrange(len(data) * 8)
@@ -166,13 +184,16 @@ def cost(quick: bool, repeats: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--flips", type=int, default=150)
+    parser.add_argument("--flips", type=int, default=300)
+    parser.add_argument("--detection-only", action="store_true",
+                        help="skip the cost part")
     parser.add_argument("--swaps", type=int, default=20)
     parser.add_argument("--seed", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
     detection(args.flips, args.swaps, args.seed)
-    cost(args.quick, 3 if args.quick else args.repeats)
+    if not args.detection_only:
+        cost(args.quick, 3 if args.quick else args.repeats)
 
 
 if __name__ == "__main__":

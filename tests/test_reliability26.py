@@ -118,23 +118,42 @@ def test_reingest_after_damage_rewrites_the_sequence(store_copy, tiny_corpus, da
 
 # -- item 6: sequence_id must be subject/folder ----------------------------------------
 
-def test_tampered_sequence_id_is_flagged_by_check_and_refused_by_resynthesise(store_copy, tmp_path):
+@pytest.fixture(scope="module")
+def modelled(tiny_corpus_factory, tmp_path_factory):
+    """A store taken through the cheapest chain to a model ("default")."""
+    from test_checksums_aggregates import CHAIN, CORPUS
+    from d3dfacs.transforms import run
+    url = tmp_path_factory.mktemp("rel26_model") / "store"
+    ingest(tiny_corpus_factory(**CORPUS), url, workers=1, progress=False)
+    store = Store.open(url, mode="r+")
+    for step, params in CHAIN:
+        assert not run(store, step, params=params, executor="serial", progress=False).failed
+    return url
+
+
+def test_tampered_sequence_id_is_flagged_by_check_and_refused_by_resynthesise(modelled, tmp_path):
     """Before: check said OK; resynthesise wrote OBJ files above --out."""
     from d3dfacs.model.api import resynthesise_sequence
-    store = Store.open(store_copy, mode="r+")
-    evil = "Eva/../../../../x"
-    for name in ("sequences", "frames"):
+    url = tmp_path / "store"
+    shutil.copytree(modelled, url)
+    store = Store.open(url, mode="r+")
+    victim = "Joe/12"
+    written, _ = resynthesise_sequence(store, "default", victim, tmp_path / "good")
+    assert written and all(p.parent == tmp_path / "good" and p.is_file() for p in written)
+    evil = "Joe/../../../../x"
+    for name in catalogue.TABLE_NAMES:
         table = store.table(name)
-        table.loc[table["sequence_id"] == SEQUENCE, "sequence_id"] = evil
-        _tamper(store, name, table)
-    report = check_store(store_copy)
+        if "sequence_id" in table.columns and (table["sequence_id"] == victim).any():
+            table.loc[table["sequence_id"] == victim, "sequence_id"] = evil
+            _tamper(store, name, table)
+    report = check_store(url)
     bad = [p for p in report.problems if p.kind == "bad_path"]
     assert len(bad) == 1 and "is not subject/folder" in bad[0].detail
     out = tmp_path / "a" / "b" / "c" / "d" / "out"
     out.parent.mkdir(parents=True)
     with pytest.raises(StoreError, match="is not subject/folder"):
-        resynthesise_sequence(Store.open(store_copy), "any", evil, out)
-    assert not [p for p in tmp_path.rglob("*.obj")]
+        resynthesise_sequence(Store.open(url), "default", evil, out)
+    assert [p for p in tmp_path.rglob("*.obj") if p.parent != tmp_path / "good"] == []
 
 
 def test_sequence_rows_with_unsafe_names_are_refused_where_made():
@@ -348,3 +367,23 @@ def test_viewer_refuses_a_symlink_out_of_the_store_and_check_deep_flags_it(store
     assert str(tmp_path).encode() not in body
     kinds = [p.kind for p in check_store(store_copy, deep=True).problems]
     assert kinds == ["link_out"]
+
+
+def test_every_array_kind_the_store_writes_ends_with_crc32c(modelled):
+    """Walks every array of a store taken through the chain to a model
+    (raw, registrations, Procrustes, model): each codec chain ends with
+    crc32c, and every stored chunk's CRC is in its prefix's inventory."""
+    url = modelled
+    kinds, recorded = {}, set()
+    for meta_path in (url / "zarr").rglob("zarr.json"):
+        meta = json.loads(meta_path.read_text())
+        if meta["node_type"] == "group":
+            crcs = meta.get("attributes", {}).get("crc32c") or {}
+            recorded |= {str(meta_path.parent / key) for key in crcs}
+            continue
+        kinds.setdefault(meta_path.parent.name, []).append(meta["codecs"][-1]["name"])
+    assert {"texture", "vertices_mm", "faces_v", "uvs", "image3d", "mean_mm",
+            "vertex_weight"} <= set(kinds), sorted(kinds)
+    assert {name for name, chains in kinds.items() if set(chains) != {"crc32c"}} == set()
+    chunks = {str(p) for p in (url / "zarr").rglob("*") if p.is_file() and p.name != "zarr.json"}
+    assert chunks and chunks <= recorded

@@ -60,10 +60,10 @@ def resynthesise_sequence(store, model_name: str, sequence_id: str, out_dir, *,
         output and not ``overwrite`` (raised before any work).
     """
     target = check_out(out_dir, overwrite=overwrite)
-    stem = _file_stem(store, sequence_id)  # before any work: a tampered id is refused
     from ..io.obj import write_obj
     from ..io.ply import write_ply
     full_model = open_model(store, model_name)
+    stem = _file_stem(store, sequence_id)  # before any mesh: a tampered id is refused
     b_t, aligned_step = sequence_parameters(store, model_name, sequence_id)
     model = full_model
     if n_components is not None:

@@ -18,6 +18,7 @@ from ..errors import ParameterError, StoreError
 from ..names import FAILED
 from ..units import cf_attrs
 from .codecs import chunk_crc, default_chunks, default_compressor, ends_with_crc32c
+from .integrity import chunk_array_dir, prefix_damage
 from .paths import _join, _now, check_relative_path, effective_storage_options
 
 
@@ -123,12 +124,6 @@ class _FsspecReadStore(_InventoryMixin, zarr.storage.FsspecStore):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._start_inventories()
-
-
-def chunk_array_dir(key: str) -> str:
-    """The array folder of a chunk key, relative like the key (zarr v3's
-    default encoding: ``<array>/c/0/1``, or ``<array>/c`` for a 0-d array)."""
-    return key.rsplit("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
 
 
 def prefix_inventory(group: zarr.Group) -> list[str]:
@@ -278,7 +273,6 @@ class ArrayMixin:
         """Why ``prefix`` is not what :meth:`finish_prefix` recorded (not
         complete, an inventory object gone, a chunk whose bytes changed), or
         None when it is intact. Reads every checksummed chunk's bytes (no decoding)."""
-        from .integrity import prefix_damage
         prefix = check_relative_path(prefix, "array prefix", self.url)
         return prefix_damage(self.fs, self.path("zarr", prefix))
 

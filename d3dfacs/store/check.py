@@ -65,8 +65,7 @@ from ..errors import D3dfacsError, StoreError
 from .subset import PARENT_ATTR, holds_raw
 from ..names import DONE, NAME_RULE, is_step
 from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
-from .arrays import chunk_array_dir
-from .integrity import damaged_chunks, links_out, missing_objects
+from .integrity import chunk_array_dir, damaged_chunks, links_out, missing_objects
 
 QUARANTINE = "_quarantine"
 

@@ -17,6 +17,12 @@ from .codecs import chunk_crc, crc_matches, ends_with_crc32c
 from .paths import _join
 
 
+def chunk_array_dir(key: str) -> str:
+    """The array folder of a chunk key, relative like the key (zarr v3's
+    default encoding: ``<array>/c/0/1``, or ``<array>/c`` for a 0-d array)."""
+    return key.rsplit("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
+
+
 def chunk_damage(data: bytes, recorded: int | None, checksummed: bool) -> str | None:
     """Why a chunk's bytes are not the ones written (None if they are).
 
@@ -55,7 +61,6 @@ def damaged_chunks(fs, base: str, attrs: Mapping,
     """``(key, reason)`` of each recorded chunk whose bytes changed (a missing
     one is left to :func:`missing_objects`). ``checksummed`` is filled with
     array folder -> ends with crc32c."""
-    from .arrays import chunk_array_dir
     crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
     checksummed = {} if checksummed is None else checksummed
     for key, recorded in sorted(crcs.items()):
