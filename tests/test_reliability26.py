@@ -69,6 +69,17 @@ def test_deleted_chunk_is_an_error_on_read_not_zeros(store_copy):
         assert "vertices_mm/c/0/0" in str(info.value) and "\n" not in str(info.value)
 
 
+def test_run_over_a_deleted_chunk_records_failed_not_done(store_copy):
+    """Before: rasterise computed from zeros and recorded 'done'."""
+    from d3dfacs.transforms import run
+    prefix = _prefix(store_copy)
+    (store_copy / "zarr" / prefix / "vertices_mm" / "c" / "0" / "0").unlink()
+    report = run(Store.open(store_copy, mode="r+"), "rasterise", executor="serial", progress=False)
+    assert set(report.failed) == {SEQUENCE} and "inventory" in report.failed[SEQUENCE]
+    derived = Store.open(store_copy).table("derived").set_index("sequence_id")
+    assert derived.at[SEQUENCE, "status"] == "failed"
+
+
 def test_deleted_frame_chunk_is_an_error_in_the_fast_frame_reader(store_copy):
     """The per-frame reader (store.chunk_read) judges the same way."""
     from d3dfacs.store.chunk_read import read_frame
