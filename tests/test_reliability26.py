@@ -313,11 +313,13 @@ def test_rerun_removes_the_partial_folder_a_killed_run_left(tmp_path):
         assert live.stdout.readline().strip() == "writing"
         killed.kill()
         killed.wait()
-        assert len(list(tmp_path.glob("out.partial-*"))) == 2
+        assert len([p for p in tmp_path.glob("out.partial-*") if p.is_dir()]) == 2
         with staged_out(out) as work:
+            assert list(work.iterdir()) == []  # the folder to fill stays empty
             (work / "b.txt").write_text("y")
-        left = list(tmp_path.glob("out.partial-*"))
-        assert len(left) == 1 and (left[0] / ".d3dfacs-partial").read_text().find(str(live.pid)) > 0
+        left = sorted(p.name for p in tmp_path.glob("out.partial-*"))
+        assert len(left) == 2 and left[1] == left[0] + ".owner"
+        assert str(live.pid) in (tmp_path / left[1]).read_text()
         assert sorted(p.name for p in out.iterdir()) == [".d3dfacs-output", "b.txt"]
     finally:
         live.kill()

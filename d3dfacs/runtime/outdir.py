@@ -112,28 +112,36 @@ def _swap(partial: Path, target: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-#: In a ``NAME.partial-*`` folder while it is being filled: who fills it
-#: (``{"host", "pid"}``), so that a later run can tell a killed run's
-#: leftover from a live one's. Removed before the folder is renamed into place.
-OWNER = ".d3dfacs-partial"
+#: Beside a ``NAME.partial-*`` folder while it is being filled
+#: (``NAME.partial-*.owner``): who fills it (``{"host", "pid"}``), so that a
+#: later run can tell a killed run's leftover from a live one's. A sibling,
+#: not a file inside: the folder stays empty for what is written into it (a
+#: store's ``create`` wants an empty folder). Deleted when the write ends.
+OWNER_SUFFIX = ".owner"
+
+
+def _owner_file(partial: Path) -> Path:
+    return partial.with_name(partial.name + OWNER_SUFFIX)
 
 
 def remove_stale_partials(target: Path) -> list[Path]:
     """Delete ``TARGET.partial-<12 hex>`` siblings left by a killed run of
-    ours: those whose :data:`OWNER` names a process on this host that is
-    gone. A live run's, another host's, and folders without the file (not
+    ours: those whose owner file (:data:`OWNER_SUFFIX`) names a process on
+    this host that is gone. A live run's, another host's, and folders without the file (not
     known to be ours) are left alone. Returns what was deleted."""
     removed = []
     for candidate in target.parent.glob(f"{glob.escape(target.name)}.partial-*"):
         if not re.fullmatch(r"\.partial-[0-9a-f]{12}", candidate.name[len(target.name):]):
             continue
         try:
-            owner = json.loads((candidate / OWNER).read_text())
+            owner = json.loads(_owner_file(candidate).read_text())
         except (OSError, ValueError):
             continue
         if isinstance(owner, dict) and owner.get("host") == socket.gethostname() \
                 and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
             shutil.rmtree(candidate, ignore_errors=True)
+            with contextlib.suppress(FileNotFoundError):
+                _owner_file(candidate).unlink()
             removed.append(candidate)
     return removed
 
@@ -167,17 +175,20 @@ def staged_out(path: "str | os.PathLike", *, overwrite: bool = False,
     target = check_out(path, overwrite=overwrite, option=option)
     remove_stale_partials(target)
     partial = _sibling(target, "partial")
+    owner = _owner_file(partial)
+    owner.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
     partial.mkdir()
-    (partial / OWNER).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
     try:
         yield partial
-        (partial / OWNER).unlink()
         mark(partial)
         check_out(target, overwrite=overwrite, option=option)
         _swap(partial, target)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            owner.unlink()
 
 
 def check_files(paths: "Sequence[str | os.PathLike]", *, overwrite: bool = False,
