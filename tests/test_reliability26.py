@@ -361,9 +361,15 @@ def test_viewer_errors_carry_no_absolute_path(store_copy, viewer, tmp_path):
     data = bytearray(chunk.read_bytes())
     data[len(data) // 2] ^= 1
     chunk.write_bytes(bytes(data))
-    status, body = _get(viewer(), f"/api/texture?id={SEQUENCE}&frame=0")
+    server = viewer()
+    status, body = _get(server, f"/api/texture?id={SEQUENCE}&frame=0")
     assert status == 400 and json.loads(body)["error"]
     assert str(tmp_path).encode() not in body and b"/tmp" not in body
+    from d3dfacs.viewer.server import public_message
+    store = Store.open(store_copy)
+    shown = public_message(StoreError(f"{store_copy}/zarr/x/c/0: bad (see /etc/passwd)\nmore"),
+                           store)
+    assert shown == "STORE/zarr/x/c/0: bad (see <path>)\\nmore"
 
 
 def test_viewer_refuses_a_symlink_out_of_the_store_and_check_deep_flags_it(store_copy, viewer,
