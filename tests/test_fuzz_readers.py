@@ -1,9 +1,11 @@
 """Fuzzing: every raw-format reader either parses or raises the project's own
 error with a message -- never an IndexError, MemoryError, numpy ValueError,
 numba error or a hang -- and what it parses agrees with an independent
-decoding where one exists: Pillow for BMP, trimesh for PLY, a plain
-``v x y z`` line reading for OBJ vertices and a plain number reading for
-``.pts``. File names are fuzzed too (arbitrary bytes, huge frame numbers)
+decoding where one exists: Pillow for BMP, trimesh for PLY (vertices and
+the vertices faces use; every face index in range), a plain line reading
+for OBJ (vertices, UVs, faces and UV faces, fan-triangulated) and a plain
+number reading for ``.pts``; ``test_planted_face_bug_is_caught`` shows the
+face oracles fail a reader whose faces are off by one. File names are fuzzed too (arbitrary bytes, huge frame numbers)
 against a bytes-level regular expression.
 
 Inputs are mutations of small valid files (truncation, byte flips, inserted
@@ -19,6 +21,7 @@ import os
 import re
 import struct
 import tempfile
+import time
 import tracemalloc
 from pathlib import Path
 
@@ -36,7 +39,13 @@ from d3dfacs.io.obj import read_obj, write_obj
 from d3dfacs.io.ply import read_ply, write_ply
 
 EXAMPLES = int(os.environ.get("D3DFACS_FUZZ_EXAMPLES", "200"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=2000, derandomize=True, database=None,
+#: Seconds one parse may take. Judged by :func:`parses_or_raises_own_error`,
+#: not by Hypothesis' deadline: the first input reaching a numba kernel (an
+#: error path, say) compiles it, seconds on a cold cache, which Hypothesis
+#: would call a DeadlineExceeded. A slow parse is therefore timed again; only
+#: one that is slow twice (a real hang or blow-up, not a compile) fails.
+DEADLINE_S = 2.0
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 HUGE_TEXT = [b"0", b"-1", b"99999999999999999999999", b"4294967296", b"2147483648",
@@ -119,11 +128,18 @@ def mutated(draw, bases: list[bytes], binary_fields: tuple[int, ...] = ()):
 def parses_or_raises_own_error(read, data, **kwargs):
     """What ``read`` returns, or None when it refused with our own error
     (which must carry a message); any other exception fails the test."""
-    try:
-        return read(data, **kwargs)
-    except D3dfacsError as exc:
-        assert str(exc).strip(), "error without a message"
-        return None
+    for attempt in range(2):
+        started = time.perf_counter()
+        try:
+            result = read(data, **kwargs)
+        except D3dfacsError as exc:
+            assert str(exc).strip(), "error without a message"
+            result = None
+        took = time.perf_counter() - started
+        if took <= DEADLINE_S:
+            return result
+    raise AssertionError(f"{getattr(read, '__name__', read)} took {took:.1f} s on this input "
+                         f"twice (over {DEADLINE_S} s even once compiled)")
 
 
 # Compile the numba code and import the oracles once, outside the deadline.
@@ -140,14 +156,59 @@ def _obj_vertices_plainly(data: bytes) -> np.ndarray:
     return np.array([[float(x) for x in row] for row in rows], dtype=np.float64).reshape(-1, 3)
 
 
+def _obj_plainly(data: bytes) -> dict:
+    """Independent decoding of an OBJ: ``vt`` rows (first two numbers) and
+    each face's corners resolved to 0-based ``v``/``vt`` indices (negative
+    ones relative to the rows defined so far), fan-triangulated."""
+    counts = {"v": 0, "vt": 0}
+    uvs, faces_v, faces_vt = [], [], []
+    for line in data.decode("utf-8", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["vt"]:
+            uvs.append([float(x) for x in words[1:3]])
+        if words[:1] in (["v"], ["vt"]):
+            counts[words[0]] += 1
+        if words[:1] != ["f"]:
+            continue
+        corners = []
+        for token in words[1:]:
+            parts = token.split("/")
+            refs = [(int(parts[k]), kind) for k, kind in ((0, "v"), (1, "vt"))
+                    if k < len(parts) and parts[k]]
+            corners.append({kind: i - 1 if i > 0 else counts[kind] + i for i, kind in refs})
+        for k in range(1, len(corners) - 1):
+            fan = (corners[0], corners[k], corners[k + 1])
+            faces_v.append([c["v"] for c in fan])
+            if all("vt" in c for c in fan):
+                faces_vt.append([c["vt"] for c in fan])
+    return {"uvs": np.array(uvs, dtype=np.float64).reshape(-1, 2),
+            "faces_v": np.array(faces_v, dtype=np.int64).reshape(-1, 3),
+            "faces_vt": np.array(faces_vt, dtype=np.int64).reshape(-1, 3) if faces_vt else None}
+
+
+def check_obj_against_oracle(mesh, data: bytes) -> None:
+    """Vertices, UVs, faces and UV faces of a parsed OBJ against the plain
+    decoding, and every face index inside its table."""
+    plain = _obj_plainly(data)
+    np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
+                               _obj_vertices_plainly(data), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mesh.uvs, dtype=np.float64), plain["uvs"], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(mesh.faces_v, dtype=np.int64), plain["faces_v"])
+    if mesh.faces_vt is None:
+        assert plain["faces_vt"] is None or len(mesh.faces_v) == 0
+    else:
+        np.testing.assert_array_equal(np.asarray(mesh.faces_vt, dtype=np.int64), plain["faces_vt"])
+        assert mesh.faces_vt.size == 0 or 0 <= mesh.faces_vt.min() <= mesh.faces_vt.max() < len(mesh.uvs)
+    assert mesh.faces_v.size == 0 or 0 <= mesh.faces_v.min() <= mesh.faces_v.max() < len(mesh.vertices)
+
+
 @FUZZ
 @given(mutated(VALID["obj"]))
 def test_fuzz_read_obj(data):
     mesh = parses_or_raises_own_error(read_obj, data, source="fuzz.obj")
     if mesh is None:
         return
-    np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
-                               _obj_vertices_plainly(data), rtol=1e-6)
+    check_obj_against_oracle(mesh, data)
 
 
 # BMP header fields: file size, pixel offset, info size, width, height,
@@ -190,11 +251,25 @@ def test_fuzz_read_ply(data):
     mesh = parses_or_raises_own_error(read_ply, data, source="fuzz.ply")
     if mesh is None:
         return
+    check_ply_against_oracle(mesh, data)
+
+
+def check_ply_against_oracle(mesh, data: bytes) -> None:
+    """Every face index inside the vertex table, and vertices (and the
+    vertices the faces use) equal to trimesh's decoding where trimesh reads
+    the same counts."""
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    assert faces.size == 0 or 0 <= faces.min() <= faces.max() < len(mesh.vertices)
     other = _trimesh_ply(data)
     vertices = getattr(other, "vertices", None)
     if vertices is not None and len(vertices) == len(mesh.vertices):
         np.testing.assert_allclose(np.asarray(mesh.vertices, dtype=np.float64),
                                    np.asarray(vertices, dtype=np.float64), rtol=1e-6)
+        # trimesh triangulates polygons its own way (a quad's other diagonal):
+        # the vertices the faces use are compared, not the triangles.
+        other_faces = np.asarray(getattr(other, "faces", np.zeros((0, 3))), dtype=np.int64)
+        if len(other_faces) == len(faces):
+            np.testing.assert_array_equal(np.unique(faces), np.unique(other_faces))
 
 
 def _pts_plainly(data: bytes) -> np.ndarray:
@@ -321,3 +396,19 @@ def test_bmp_header_claiming_100000_squared_refused_before_allocation(tmp_path):
         tracemalloc.stop()
     assert "absurd.bmp" in str(info.value) and "100000x100000" in str(info.value)
     assert peak < 1_000_000  # the decoded image would be 30 GB
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply"])
+def test_planted_face_bug_is_caught(fmt):
+    """Fault injection of the oracle: a reader returning every face index
+    plus one (what the vertex-only oracles let pass) fails the check."""
+    import dataclasses
+    reader, check = {"obj": (read_obj, check_obj_against_oracle),
+                     "ply": (read_ply, check_ply_against_oracle)}[fmt]
+    for data in VALID[fmt]:
+        mesh = reader(data)
+        check(mesh, data)  # the real reader passes
+        field = "faces_v" if fmt == "obj" else "faces"
+        broken = dataclasses.replace(mesh, **{field: getattr(mesh, field) + 1})
+        with pytest.raises(AssertionError):
+            check(broken, data)

@@ -107,7 +107,14 @@ def format_error(row: dict) -> str:
         where += f":{int(line)}"
     elif byte is not None and not pd.isna(byte):
         where += f" (byte {int(byte)})"
-    return f"{row['severity']:7s} [{row['stage']}] {where}: {row['reason']}"
+    return one_line(f"{row['severity']:7s} [{row['stage']}] {where}: {row['reason']}")
+
+
+def one_line(text: str) -> str:
+    """``text`` with control characters (a newline in a file name) escaped,
+    so that one error stays one line."""
+    return "".join(c if c == "\t" or (ord(c) >= 32 and ord(c) != 127)
+                   else repr(c)[1:-1] for c in str(text))
 
 
 def ingest(raw: "str | os.PathLike", store_url: "str | os.PathLike", *, format: str = "obj",

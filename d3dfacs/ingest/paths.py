@@ -30,6 +30,17 @@ def printable_name(path: "str | os.PathLike") -> str | None:
     return None
 
 
+def _unsafe_name(name: str) -> str | None:
+    """Why a subject or sequence folder name cannot be a catalogue name
+    (a backslash, a control character such as a newline), or None."""
+    bad = sorted({c for c in name if c == "\\" or ord(c) < 32 or ord(c) == 127})
+    if not bad:
+        return None
+    shown = ", ".join(repr(c) for c in bad)
+    return (f"folder name holds {shown}: names become file names in exports and must be "
+            "plain (no backslash or control characters); skipped, rename it to ingest it")
+
+
 def escapes(path: Path, raw: Path) -> Path | None:
     """Where ``path`` really is, if that is outside the RAW tree ``raw``
     (through a symlink, ``..`` or an absolute path), else ``None``."""

@@ -18,7 +18,7 @@ import pandas as pd
 
 from ..errors import FacsParseError, InputError, ParameterError
 from ..facs import parse_facs
-from .paths import _relative, escapes, printable_name
+from .paths import _relative, _unsafe_name, escapes, printable_name
 from .problems import _error_row, _from_input_error
 from .subjects import read_subjects
 
@@ -200,14 +200,21 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
     specs, quarantined, seen = [], [], set()
     mesh_ext = "ply" if format == "flame-ply" else "obj"
     exts = {mesh_ext} | ({"bmp"} if format == "obj" else set())
-    subject_dirs = sorted(p for p in raw.iterdir() if p.is_dir() and p.name not in RESERVED_DIRS
-                          and not p.name.startswith((".", "_")))
+    folders = sorted(p for p in raw.iterdir() if p.is_dir() and p.name not in RESERVED_DIRS)
+    subject_dirs = [p for p in folders if not p.name.startswith((".", "_"))]
+    errors += [_error_row("folder name starts with '.' or '_' (hidden or private): not read "
+                          "as a subject; rename it to ingest it", "layout",
+                          path=printable_name(p.name) or p.name, severity="warning")
+               for p in folders if p.name.startswith((".", "_"))]
     known_subjects = set(subjects["subject"])
     for subject_dir in subject_dirs:
         subject = subject_dir.name
         if printable_name(subject) is not None:
             errors.append(_error_row("subject folder name is not UTF-8; skipped", "layout",
                                      path=printable_name(subject)))
+            continue
+        if _unsafe_name(subject):
+            errors.append(_error_row(_unsafe_name(subject), "layout", path=subject))
             continue
         target = escapes(subject_dir, raw)
         if target is not None:  # never list, let alone read, what is outside RAW
@@ -225,6 +232,11 @@ def scan(raw: "str | os.PathLike", *, format: str = "obj", with_groundtruth: boo
                 continue
             sequence_id = f"{subject}/{folder}"
             seen.add((subject, folder))
+            if _unsafe_name(folder):
+                errors.append(_error_row(_unsafe_name(folder), "layout", path=sequence_id,
+                                         sequence_id=sequence_id))
+                quarantined.append(sequence_id)
+                continue
             problems: list[dict] = []
             target = escapes(folder_dir, raw)
             if target is not None:

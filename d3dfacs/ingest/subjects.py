@@ -32,9 +32,16 @@ def read_subjects(raw: Path) -> tuple[pd.DataFrame, list[dict]]:
     if linked_out is not None:
         errors.append(_error_row(f"links outside the RAW tree (to {linked_out}); not read, "
                                  "using the packaged table", "subjects", path="subjects.csv"))
+    text = None
     if path.exists() and linked_out is None:
-        source, text = "subjects.csv", path.read_text(encoding="utf-8", errors="replace")
-    else:
+        data = path.read_bytes()
+        try:
+            source, text = "subjects.csv", data.decode("utf-8-sig")
+        except UnicodeDecodeError as error:
+            errors.append(_error_row(f"not UTF-8 (byte 0x{data[error.start]:02x}); not read, "
+                                     "using the packaged table; save it as UTF-8", "subjects",
+                                     path="subjects.csv", byte=error.start))
+    if text is None:
         source = PACKAGED_SUBJECTS
         text = resources.files("d3dfacs.catalog").joinpath("d3dfacs_subjects.csv").read_text()
     rows = []

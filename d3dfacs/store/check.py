@@ -21,11 +21,16 @@ kind                   meaning
                        recorded at write (a swapped or replayed chunk)
 ``rollback``           ``CURRENT`` is older than a version that was once
                        current, or does not chain to its parent's SHA-256
+``link_out``           with ``deep``: a prefix, or a file in it, that is a
+                       symbolic link leading out of the store
 ``duplicate_key``      two rows of a table share its key
 ``bad_name``           a ``derived.step`` (a model's name) that is not a plain
                        name (markup or path characters: tampering)
 ``uncatalogued``       a complete raw prefix of a sequence the catalogue lacks
-                       (and has no ingest error for): a lost update
+                       (and has no ingest error for) that a catalogue version
+                       once named: a lost update. One that no version ever
+                       named is an unfinished write (an ingest stopped before
+                       its commit): a note, not damage
 =====================  =========================================================
 
 A materialised subset that left its sequences' raw arrays in its parent
@@ -60,8 +65,7 @@ from ..errors import D3dfacsError, StoreError
 from .subset import PARENT_ATTR, holds_raw
 from ..names import DONE, NAME_RULE, is_step
 from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
-from .arrays import chunk_array_dir
-from .codecs import chunk_crc, crc_matches, ends_with_crc32c
+from .integrity import chunk_array_dir, damaged_chunks, links_out, missing_objects
 
 QUARANTINE = "_quarantine"
 
@@ -201,64 +205,35 @@ def _prefix_problems(store: Store, prefix: str, sequence_id: str, step: str | No
     if not attrs.get("complete"):
         return [Problem("prefix_incomplete", where, "not marked complete (a writer stopped "
                         "before finishing it)", sequence_id, step)]
-    fs.invalidate_cache(base)
-    present = {p[len(base) + 1:] for p in fs.find(base)}
     problems = []
-    inventory = attrs.get("objects")
-    if isinstance(inventory, list):
-        missing = sorted(set(inventory) - present)
-        if missing:
-            problems.append(Problem("missing_object", f"{where}/{missing[0]}",
-                                    f"{len(missing)} object(s) of the prefix's inventory are "
-                                    f"gone: {', '.join(missing[:5])}", sequence_id, step))
-    for key in sorted(k for k in present if k.endswith("zarr.json")):
+    missing = missing_objects(fs, base, attrs)
+    if missing:
+        problems.append(Problem("missing_object", f"{where}/{missing[0]}",
+                                f"{len(missing)} object(s) of the prefix's inventory are "
+                                f"gone: {', '.join(missing[:5])}", sequence_id, step))
+    fs.invalidate_cache(base)
+    for key in sorted(p[len(base) + 1:] for p in fs.find(base) if p.endswith("zarr.json")):
         problem = _array_metadata_problem(fs, base, key, where)
         if problem is not None:
             problem.sequence_id, problem.step = sequence_id, step
             problems.append(problem)
+    if deep:
+        linked = links_out(store, prefix)
+        if linked:
+            return problems + [Problem("link_out", f"{where}/{linked[0]}".rstrip("/"),
+                                       f"{len(linked)} symbolic link(s) leading out of the "
+                                       "store (never written by d3dfacs; readers refuse them)",
+                                       sequence_id, step)]
     if deep and not problems:
         crcs = attrs.get("crc32c") if isinstance(attrs.get("crc32c"), dict) else {}
         checksummed: dict[str, bool] = {}
-        problems += _crc_problems(store, base, where, crcs, sequence_id, step, checksummed)
+        problems += [Problem("unreadable_chunk", f"{where}/{key}", reason, sequence_id, step)
+                     for key, reason in damaged_chunks(fs, base, attrs, checksummed)]
         # Decoded: every array whose chunks no real CRC covers (no crc32c
         # codec: the recorded "CRC" of stores before issue 26 is its last 4 bytes).
         covered = {key for key in crcs if checksummed.get(chunk_array_dir(key))}
         problems += _deep_problems(store, prefix, sequence_id, step, checked=covered)
     return problems
-
-
-def _crc_problems(store: Store, base: str, where: str, crcs: Mapping, sequence_id,
-                  step, checksummed: dict | None = None) -> list[Problem]:
-    """Each recorded chunk: its bytes against its own CRC-32C trailer (a bit
-    flip) and that trailer against the one recorded at write (a swap).
-    ``checksummed`` is filled with array folder -> ends with crc32c."""
-    problems = []
-    checksummed = {} if checksummed is None else checksummed
-    for key, recorded in sorted(crcs.items()):
-        array_dir = chunk_array_dir(key)
-        if array_dir not in checksummed:
-            checksummed[array_dir] = _ends_with_crc32c(store.fs, _join(base, array_dir, "zarr.json"))
-        try:
-            data = store.fs.cat_file(_join(base, key))
-        except FileNotFoundError:
-            continue  # reported as missing_object
-        if checksummed[array_dir] and not crc_matches(data):
-            problems.append(Problem("unreadable_chunk", f"{where}/{key}",
-                                    "bytes do not match their CRC-32C (bit rot or tampering)",
-                                    sequence_id, step))
-        elif chunk_crc(data) != recorded:
-            problems.append(Problem("unreadable_chunk", f"{where}/{key}",
-                                    f"CRC {chunk_crc(data)} is not the {recorded} recorded when "
-                                    "the prefix was written (a swapped or replaced chunk)",
-                                    sequence_id, step))
-    return problems
-
-
-def _ends_with_crc32c(fs, path: str) -> bool:
-    try:
-        return ends_with_crc32c(fs.cat_file(path))
-    except FileNotFoundError:
-        return False
 
 
 def _owned(problems: list[Problem], prefix: str) -> list[Problem]:
@@ -345,6 +320,7 @@ def check_store(url, *, storage_options: Mapping | None = None,
     report.problems += problems
     report.checked["tables"] = len(TABLE_NAMES)
     store = Store(url, fs, root, "r", storage_options)
+    report.notes += store.lock_notes()
     report.problems += _rollback_problems(store, manifest)
     report.problems += _duplicate_problems(tables, manifest)
     report.problems += _name_problems(tables)
@@ -362,7 +338,9 @@ def check_store(url, *, storage_options: Mapping | None = None,
         report.problems += _owned(_prefix_problems(store, prefix, sequence_id, step, deep),
                                   prefix)
     report.checked["prefixes"] = len(prefixes)
-    report.problems += _uncatalogued_problems(store, tables)
+    lost, unfinished = _uncatalogued(store, tables)
+    report.problems += lost
+    report.notes += unfinished
     report.notes += _layout_notes(store, prefixes)
     return report
 
@@ -421,16 +399,15 @@ def _rollback_problems(store: Store, manifest: Mapping) -> list[Problem]:
 
 def _name_problems(tables: Mapping) -> list[Problem]:
     """Subject and folder values that exports would turn into paths: each must
-    be one plain name (see :func:`d3dfacs.runtime.outdir.confined`)."""
-    from ..runtime.outdir import confined
+    be one plain name, and ``sequence_id`` exactly ``subject/folder``
+    (:func:`d3dfacs.store.schema.sequence_name_problem`)."""
     problems = []
     if "sequences" not in tables:
         return problems
     for row in tables["sequences"].select(["sequence_id", "subject", "folder"]).to_pylist():
-        try:
-            confined("", row["subject"], row["folder"], what="catalogue subject/folder")
-        except StoreError as error:
-            problems.append(Problem("bad_path", "catalog: sequences", str(error),
+        problem = catalogue.sequence_name_problem(row["sequence_id"], row["subject"], row["folder"])
+        if problem is not None:
+            problems.append(Problem("bad_path", "catalog: sequences", problem,
                                     row["sequence_id"]))
     if "derived" in tables:  # steps (model names among them) reach paths and the viewer
         for row in tables["derived"].select(["sequence_id", "step"]).to_pylist():
@@ -459,25 +436,41 @@ def _duplicate_problems(tables: Mapping, manifest: Mapping) -> list[Problem]:
     return problems
 
 
-def _uncatalogued_problems(store: Store, tables: Mapping) -> list[Problem]:
-    """Complete raw prefixes of sequences the catalogue neither lists nor explains."""
+def _uncatalogued(store: Store, tables: Mapping) -> tuple[list[Problem], list[str]]:
+    """Complete raw prefixes of sequences the catalogue neither lists nor explains.
+
+    One that some catalogue version on disk names is a lost update (a
+    problem). One that no version ever named is an unfinished write (an
+    ingest stopped between its arrays and its commit): the store is
+    consistent, so it is a note naming its cleanup, not damage.
+    """
     if "sequences" not in tables or "ingest_errors" not in tables:
-        return []
+        return [], []
     known = set(tables["sequences"].column("sequence_id").to_pylist())
     known |= {s for s in tables["ingest_errors"].column("sequence_id").to_pylist() if s}
-    problems, seen = [], set()
+    problems, unfinished, seen = [], [], set()
+    named = None
     for prefix in store.array_prefixes():
         parts = prefix.split("/")
         sequence_id = f"{parts[1]}/{parts[2]}"
         if parts[3] != "raw" or sequence_id in known or sequence_id in seen:
             continue
-        if _prefix_complete(store, prefix):
-            seen.add(sequence_id)
+        if not _prefix_complete(store, prefix):
+            continue
+        seen.add(sequence_id)
+        named = store.named_prefixes() if named is None else named
+        if prefix in named:
             problems.append(Problem("uncatalogued", f"zarr/{prefix}",
                                     "a complete ingest of this sequence is not in the catalogue "
                                     "(a lost update?); rerun 'd3dfacs ingest RAW STORE'",
                                     sequence_id))
-    return problems
+        else:
+            unfinished.append(sequence_id)
+    notes = [f"unfinished writes (not damage): {len(unfinished)} sequence(s) written but never "
+             f"committed, an ingest that stopped early ({', '.join(unfinished[:5])}); rerun "
+             "'d3dfacs ingest RAW STORE' to catalogue them, or leave them: Store.gc removes "
+             "uncommitted prefixes after its grace period"] if unfinished else []
+    return problems, notes
 
 
 def _prefix_complete(store: Store, prefix: str) -> bool:

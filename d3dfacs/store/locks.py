@@ -37,11 +37,38 @@ LOCK_NAMES = (".lock", ".run.lock")
 _UNREADABLE = {"host": "?", "pid": None, "command": "?", "time": "?", "unreadable": True}
 
 
+def _temporary_name(path: str) -> str:
+    """Where :meth:`LockMixin._write_local` writes a lock before its rename."""
+    return f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+
+
+def is_lock_file(name: str) -> bool:
+    """Whether a store's top-level ``name`` is a lock, its guard, or a lock's
+    temporary file (``.lock.<pid>.<8 hex>.tmp``: a concurrent writer's, live)."""
+    import re
+    return name in LOCK_NAMES or any(
+        name == f"{lock}.guard" or re.fullmatch(re.escape(lock) + r"\.\d+\.[0-9a-f]{8}\.tmp", name)
+        for lock in LOCK_NAMES)
+
+
 def describe_holder(holder: Mapping) -> str:
     if holder.get("unreadable"):
         return "an empty or unreadable lock"
     return (f"pid {holder.get('pid')} on {holder.get('host')} "
             f"({holder.get('command')!r}) since {holder.get('time')}")
+
+
+def how_to_break(holder: Mapping, where: str) -> str:
+    """What to do about a lock at ``where`` held by ``holder``, safely."""
+    if holder.get("unreadable"):
+        return (f"if no d3dfacs command is writing this store, delete {where} (an empty lock "
+                "older than the wait timeout is taken over automatically)")
+    here = holder.get("host") == socket.gethostname()
+    check = (f"'ps -p {holder.get('pid')}' on {holder.get('host')} shows no d3dfacs process "
+             f"(a pid of another program means the pid was reused)")
+    auto = " (a dead process on this host is noticed automatically)" if here else \
+        " (another host's process cannot be checked from here)"
+    return f"if {check}, delete {where}{auto}"
 
 
 def _holder_dead(holder: Mapping) -> bool:
@@ -75,6 +102,19 @@ def _flock(path: str) -> Iterator[None]:
 class LockMixin:
     """Lock methods of :class:`d3dfacs.store.Store`."""
 
+    def lock_notes(self) -> list[str]:
+        """One line per lock file present: who holds it, since when, and how
+        to break it safely (``d3dfacs check`` prints these)."""
+        notes = []
+        for name in LOCK_NAMES:
+            holder, age = self._read_lock(self.path(name))
+            if holder is not None and not (holder.get("pid") == os.getpid()
+                                           and holder.get("host") == socket.gethostname()):
+                since = "" if age is None else f", {age:.0f} s ago"
+                notes.append(f"{name} is held by {describe_holder(holder)}{since}; "
+                             + how_to_break(holder, self._url(self.path(name))))
+        return notes
+
     @contextlib.contextmanager
     def lock(self, timeout: float = LOCK_TIMEOUT_S, poll: float = 0.05, *,
              name: str = ".lock", on_wait=None) -> Iterator[dict]:
@@ -98,8 +138,9 @@ class LockMixin:
                 told = True
             if time.monotonic() >= deadline:
                 who = "unknown holder" if current is None else describe_holder(current)
+                advice = how_to_break(current or dict(_UNREADABLE), self._url(path))
                 raise StoreError(f"{self._url(path)}: store is locked by {who}; waited "
-                                 f"{timeout:g} s. If that process is gone, delete the lock file.")
+                                 f"{timeout:g} s; {advice}")
             time.sleep(poll)
         try:
             yield holder
@@ -146,7 +187,7 @@ class LockMixin:
 
     @staticmethod
     def _write_local(path: str, data: bytes) -> None:
-        temporary = f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+        temporary = _temporary_name(path)
         try:
             with open(temporary, "wb") as f:
                 f.write(data)

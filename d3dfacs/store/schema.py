@@ -186,6 +186,23 @@ def conform(name: str, data: "pa.Table | pd.DataFrame | Iterable[Mapping]") -> p
     return table
 
 
+def sequence_name_problem(sequence_id: str, subject: str, folder: str) -> str | None:
+    """Why a ``sequences`` row's names are unsafe (None if they are not):
+    ``subject`` and ``folder`` must each be one plain path component (they
+    become file and folder names in exports, see
+    :func:`d3dfacs.runtime.outdir.confined`), and ``sequence_id`` must be
+    exactly ``subject/folder`` (code that splits it builds paths from it)."""
+    from ..runtime.outdir import confined
+    try:
+        confined("", subject, folder, what="catalogue subject/folder")
+    except StoreError as error:
+        return str(error)
+    if sequence_id != f"{subject}/{folder}":
+        return (f"sequence_id {sequence_id!r} is not subject/folder "
+                f"({subject!r}/{folder!r}); refused")
+    return None
+
+
 def _cast_column(table: str, field: pa.Field, values: Any) -> pa.ChunkedArray:
     try:
         if isinstance(values, (pa.Array, pa.ChunkedArray)):
@@ -347,10 +364,19 @@ def sequence_record(subject: str, folder: str, combo: FacsCombo, *, frame_number
         The frame numbers from the file names, ascending.
     array_prefix, content_hash, source, peak_frame, format, ingested_at
         Stored as given (``ingested_at`` defaults to now).
+
+    Raises
+    ------
+    SchemaError
+        No frames, or a subject or folder that is not one plain name
+        (:func:`sequence_name_problem`): rows are checked where they are made.
     """
     frames = np.asarray(frame_numbers, dtype=np.int64)
     if frames.size == 0:
         raise SchemaError(f"sequence {subject}/{folder}: no frames")
+    problem = sequence_name_problem(f"{subject}/{folder}", subject, folder)
+    if problem is not None:
+        raise SchemaError(f"sequence {subject!r}/{folder!r}: {problem}")
     lo, hi = au_mask(combo.numbers)
     return {
         "sequence_id": f"{subject}/{folder}", "subject": subject, "folder": folder,
