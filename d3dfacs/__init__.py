@@ -1,7 +1,31 @@
 """d3dfacs: a toolkit for dynamic 3D FACS data (D3DFACS, Cosker et al. ICCV 2011)."""
 from __future__ import annotations
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    """The installed distribution's version, else the source tree's ``pyproject.toml``.
+
+    ``code_version`` in every derived row, lineage record and model comes from
+    here (one source: the package metadata). A source tree that was never
+    installed reads the version its ``pyproject.toml`` declares; failing both,
+    ``0+unknown``.
+    """
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("d3dfacs")
+    except PackageNotFoundError:
+        pass
+    import tomllib
+    from pathlib import Path
+    try:
+        with open(Path(__file__).resolve().parents[1] / "pyproject.toml", "rb") as f:
+            project = tomllib.load(f).get("project", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return "0+unknown"
+    return str(project["version"]) if project.get("name") == "d3dfacs" else "0+unknown"
+
+
+__version__ = _version()
 
 import warnings as _warnings
 

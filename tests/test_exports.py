@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from d3dfacs.errors import ParameterError
-from d3dfacs.materialise.subset import materialise
+from d3dfacs.materialise import materialise
 from d3dfacs.geometry.raster import uv_to_px
 from d3dfacs.names import DEFAULT_METHOD, meshes_step
 from d3dfacs.transforms.views import open_output

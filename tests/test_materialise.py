@@ -21,8 +21,8 @@ from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError, StoreError
 from d3dfacs.facs import parse_facs
 from d3dfacs.ingest.ingest_raw import ingest
-from d3dfacs.materialise.subset import (MissingStepsError, lineage, materialise, parent_of,
-                                        read_manifest)
+from d3dfacs.materialise import (MissingStepsError, lineage, materialise, parent_of,
+                                 read_manifest)
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status
@@ -321,7 +321,7 @@ def test_a_flipped_byte_in_a_held_chunk_of_a_subset_is_still_found(subset, tmp_p
                                           ({"steps": ["meshes_lk"]}, False),
                                           ({"steps": "meshes_lk"}, True), (None, True)])
 def test_holds_raw_only_believes_a_steps_list_without_raw(record, held):
-    from d3dfacs.materialise.subset import holds_raw
+    from d3dfacs.materialise import holds_raw
     assert holds_raw(record) is held
 
 

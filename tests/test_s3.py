@@ -19,7 +19,7 @@ from d3dfacs.store.schema import TABLE_NAMES
 from d3dfacs.cli import main
 from d3dfacs.errors import StoreError
 from d3dfacs.ingest.ingest_raw import ingest
-from d3dfacs.materialise.subset import materialise
+from d3dfacs.materialise import materialise
 from d3dfacs.splits import make_splits
 from d3dfacs.store import Store
 from d3dfacs.transforms import run

@@ -209,7 +209,7 @@ def test_a_view_reads_like_an_array(views_store):
 def test_default_layout_stores_no_renderings_and_reads_views(views_store, tmp_path):
     """Without the cache: no renderings stored, the same data read, and
     materialise writes from views what it writes from the cache."""
-    from d3dfacs.materialise.subset import materialise
+    from d3dfacs.materialise import materialise
     from d3dfacs.store import Store
     from d3dfacs.transforms import run
     store = views_store

@@ -13,7 +13,6 @@ from typing import Iterator
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError, ParameterError, SchemaError, StoreError
