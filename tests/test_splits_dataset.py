@@ -75,7 +75,7 @@ def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, 
     ds = d3dfacs.splits.open(work / "splits", fold=0, part="train")
     x, _ = ds[0]
     row = ds.rows.iloc[0]
-    oracle = Store.open(work / "store")
+    oracle = d3dfacs.open_store(work / "store")  # the read side: .sequence(...)
     prefix = oracle.sequence(row["sequence_id"]).prefixes["raw"]
     frames = list(oracle.open_array(f"{prefix}/frames")[...])
     np.testing.assert_array_equal(
