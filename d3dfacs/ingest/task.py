@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from ..errors import InputError, StoreError
 from ..facs import parse_facs
 from ..store import Store
 from ..store import schema as catalogue
+from ..store.fingerprint import sha256_file
 from .paths import _relative, escapes
 from .problems import _error_row, _from_input_error
 from .scan import SequenceSpec
@@ -45,13 +47,8 @@ class SequenceResult:
 
 
 def _sha256(path: Path) -> tuple[str, int]:
-    digest = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-            size += len(block)
-    return digest.hexdigest(), size
+    """The file's SHA-256 (the package's one file hash) and its size in bytes."""
+    return sha256_file(path), os.path.getsize(path)
 
 
 def content_hash(spec: SequenceSpec, checksums: dict[str, str]) -> str:

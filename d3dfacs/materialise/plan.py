@@ -65,10 +65,10 @@ def by_sequence(items: Sequence[Item]) -> dict[str, list[Item]]:
 
 
 def byte_bar(total: int, label: str, enabled: bool):
-    """A tqdm bar counting the bytes (of ``total``) a writer has written."""
-    from tqdm.auto import tqdm
-    return tqdm(total=total, desc=label, unit="B", unit_scale=True, unit_divisor=1024,
-                disable=not enabled, dynamic_ncols=True)
+    """A bar counting the bytes (of ``total``) a writer has written."""
+    from ..runtime.progress import progress_bar
+    return progress_bar(label, total=total, unit="B", enabled=enabled, unit_scale=True,
+                        unit_divisor=1024)
 
 
 __all__ = ["Item", "by_sequence", "byte_bar", "plan_items"]

@@ -276,8 +276,8 @@ def run_baseline(directory, *, folds=None, C: float = 1.0, max_iter: int = 1000,
         check_files(outputs, overwrite=overwrite, option="baseline")
     folder = open_labelled(directory, store=store)
     rows = []
-    from tqdm.auto import tqdm
-    for fold in tqdm(chosen, desc="baseline folds", unit="fold", disable=not progress):
+    from ..runtime.progress import progress_bar
+    for fold in progress_bar("baseline folds", iterable=chosen, unit="fold", enabled=progress):
         X_train, train, X_test, test = folder.fold(fold)
         y_train = train[columns].to_numpy(np.int8)
         y_test = test[columns].to_numpy(np.int8)

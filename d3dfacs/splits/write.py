@@ -161,9 +161,9 @@ def _write_features(store, source: FeatureSource, labels: pd.DataFrame, out: Pat
     # Written through a memory map one sequence at a time: bounded memory.
     matrix = np.lib.format.open_memmap(out / "features.npy", mode="w+", dtype=np.float32,
                                        shape=(len(labels), width))
-    from tqdm.auto import tqdm
-    with tqdm(total=len(labels), desc=f"splits features {source}", unit="row",
-              disable=not progress) as bar:
+    from ..runtime.progress import progress_bar
+    with progress_bar(f"splits features {source}", total=len(labels), unit="row",
+                      enabled=progress) as bar:
         for rows, block in feat.iter_vector_blocks(store, source, labels, paths):
             matrix[rows] = block
             bar.update(len(block))

@@ -139,7 +139,8 @@ class BuildModel(AggregateTransform):
 
 
 TRANSFORM = BuildModel(
-    name="build_model", version="3",  # 3: the model's arrays with crc32c (issue 26)
+    # 3: the model's arrays with crc32c; 4: b_shape in mm, b_texture in colour levels
+    name="build_model", version="4",
     description="Build the named PCA shape and texture model; parameterise every sequence.",
     params=(
         Param("name", str, DEFAULT_MODEL, check=check_name,

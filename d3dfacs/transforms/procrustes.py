@@ -67,7 +67,8 @@ class Procrustes(AggregateTransform):
 
 
 TRANSFORM = Procrustes(
-    name="procrustes", version="3",  # 3: mean_mm, vertex_weight with crc32c (issue 26)
+    # 3: mean_mm, vertex_weight with crc32c; 4: the pose says its units (rotation 1, translation mm)
+    name="procrustes", version="4",
     description="Remove head pose from the registered meshes by generalised Procrustes analysis.",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS, help="whose registered meshes"),
