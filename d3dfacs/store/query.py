@@ -202,10 +202,7 @@ def _token_filters(store, sequences: pa.Table, keep, tokens: dict) -> pa.Chunked
     def having(token):
         return pc.is_in(ids, value_set=_sequences_matching(au_codes, token))
 
-    for token in tokens["all_of"] or ():
-        if token.laterality or token.intensity:
-            keep = pc.and_(keep, having(token))
-    for token in tokens["exactly"] or ():
+    for token in (tokens["all_of"] or ()) + (tokens["exactly"] or ()):
         if token.laterality or token.intensity:
             keep = pc.and_(keep, having(token))
     for token in tokens["none_of"] or ():
