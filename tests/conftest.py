@@ -1,10 +1,16 @@
-"""Shared fixtures: a tiny synthetic corpus, generated once per test session."""
+"""Shared fixtures: one session-wide family of synthetic corpora and stores.
+
+Every corpus and store is built once per session by
+:class:`d3dfacs.testing.StoreFamily` (the builders the benchmarks use too)
+and shared read-only; a test that modifies one copies it first
+(``store_family.copy(path, tmp_path / "store")``).
+"""
 from __future__ import annotations
 
 import pytest
 
-#: Every pipeline step, in order: the demo's own list.
-from d3dfacs.demo import PIPELINE as PIPELINE_STEPS
+from d3dfacs.testing import (LK_MODEL_CHAIN, PIPELINE_CORPUS, PIPELINE_STEPS, REFERENCE_CORPUS,
+                             StoreFamily)
 
 
 @pytest.fixture(scope="session")
@@ -16,28 +22,21 @@ def s3():
 
 
 @pytest.fixture(scope="session")
-def tiny_corpus_factory(tmp_path_factory):
+def store_family(tmp_path_factory) -> StoreFamily:
+    """The session's corpora and stores, each built on first use."""
+    return StoreFamily(tmp_path_factory.mktemp("family"))
+
+
+@pytest.fixture(scope="session")
+def tiny_corpus_factory(store_family):
     """Build (and cache) tiny corpora: ``tiny_corpus_factory(**overrides) -> Path``.
 
     Overrides are :func:`d3dfacs.synth.generate_corpus` keywords (``seed``,
-    ``n_frames``, ``sequences``, ...). The same overrides return the same
-    directory, so tests can share a corpus; do not modify its files.
+    ``n_frames``, ``sequences``, ...; preset tiny, seed 0 unless given). The
+    same overrides return the same directory, so tests can share a corpus;
+    do not modify its files.
     """
-    from d3dfacs.synth import generate_corpus
-
-    cache: dict = {}
-
-    def make(**overrides):
-        key = tuple(sorted((k, repr(v)) for k, v in overrides.items()))
-        if key not in cache:
-            options = {"preset": "tiny", "seed": 0, "progress": False}
-            options.update(overrides)
-            root = tmp_path_factory.mktemp("tiny_corpus")
-            generate_corpus(root, **options)
-            cache[key] = root
-        return cache[key]
-
-    return make
+    return store_family.corpus
 
 
 @pytest.fixture(scope="session")
@@ -46,39 +45,32 @@ def tiny_corpus(tiny_corpus_factory):
     return tiny_corpus_factory()
 
 
-#: The reduced "small" corpus the pipeline tests share: 2 subjects, 4
-#: sequences each (three of the paper's Table 2 and a lone jaw drop), 14
-#: frames, 256x320 maps, ~4K vertices. Small enough for CI, large enough for
-#: registration, modelling and AU synthesis to be real problems.
-PIPELINE_CORPUS = dict(preset="small", seed=0, subjects=2,
-                       sequences=["26", "12+10", "1+4+15", "9+10+25"],
-                       n_frames=14, resolution=(256, 320), n_vertices=4000)
+@pytest.fixture(scope="session")
+def reference_store(store_family):
+    """:data:`d3dfacs.testing.REFERENCE_CORPUS` ingested (no ground truth) and
+    rasterised, in process. Do not modify it: copy it."""
+    return store_family.store(REFERENCE_CORPUS, ["rasterise"])
 
 
 @pytest.fixture(scope="session")
-def pipeline_corpus(tmp_path_factory):
-    """Path of the reduced small corpus (with ground truth)."""
-    from d3dfacs.synth import generate_corpus
-    root = tmp_path_factory.mktemp("pipeline_corpus")
-    generate_corpus(root, progress=False, workers=2, **PIPELINE_CORPUS)
-    return root
+def lk_model_store(store_family):
+    """The reference store run on through :data:`d3dfacs.testing.LK_MODEL_CHAIN`
+    (LK's registration up to ``model_default``). Do not modify it: copy it."""
+    return store_family.store(REFERENCE_CORPUS, LK_MODEL_CHAIN)
 
 
 @pytest.fixture(scope="session")
-def pipeline_store(pipeline_corpus, tmp_path_factory):
-    """A store of :data:`PIPELINE_CORPUS` with every pipeline step run (with
-    default parameters). Tests must not modify it: copy it first."""
-    from d3dfacs.ingest.ingest_raw import ingest
-    from d3dfacs.store import Store
-    from d3dfacs.transforms import run
-    url = tmp_path_factory.mktemp("pipeline_store") / "store"
-    ingest(pipeline_corpus, url, with_groundtruth=True, workers=2, progress=False)
-    store = Store.open(url, mode="r+")
-    for step in PIPELINE_STEPS:
-        report = run(store, step, workers=2, progress=False)
-        assert not report.failed, (step, report.failed)
-    for step in ("register_global", "sample_meshes"):      # LK's meshes, to compare
-        report = run(store, step, params={"method": "lk"}, workers=2, progress=False)
-        assert not report.failed, (step, report.failed)
+def pipeline_corpus(store_family):
+    """Path of :data:`d3dfacs.testing.PIPELINE_CORPUS` (with ground truth)."""
+    return store_family.corpus(workers=2, **PIPELINE_CORPUS)
+
+
+@pytest.fixture(scope="session")
+def pipeline_store(store_family, pipeline_corpus):
+    """A store of :data:`d3dfacs.testing.PIPELINE_CORPUS` with every pipeline
+    step run (default parameters) and LK's global registration and meshes.
+    Tests must not modify it: copy it. A StoreReader (the Store and its
+    stages by name)."""
     from d3dfacs import open_store
-    return open_store(url)  # a StoreReader: the Store and its stages by name
+    url = store_family.store(PIPELINE_CORPUS, PIPELINE_STEPS, with_groundtruth=True, workers=2)
+    return open_store(url)

@@ -35,12 +35,8 @@ def corpus(tiny_corpus_factory):
 
 
 @pytest.fixture(scope="module")
-def reference(corpus, tmp_path_factory):
-    url = tmp_path_factory.mktemp("attack_reference") / "store"
-    ingest(corpus, url, workers=1, progress=False)
-    assert not run(Store.open(url, mode="r+"), "rasterise", executor="serial",
-                   progress=False).failed
-    return url
+def reference(corpus, store_family):
+    return store_family.store(CORPUS, ["rasterise"])
 
 
 @pytest.fixture()
@@ -574,7 +570,10 @@ def test_disk_full_is_one_line(corpus, tmp_path):
         filler.unlink()
     assert result.returncode != 0
     assert "Traceback" not in result.stderr, result.stderr[-3000:]
-    assert "no space left" in result.stderr.lower() or "quarantined" in result.stdout
+    # 5.6 KB free: the store's first commit cannot be written, so the command
+    # fails with the one environment error (no sequence gets as far as quarantine).
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "no space left" in result.stderr.lower(), result.stderr
 
 
 def test_run_exits_nonzero_when_blocked_and_names_the_unblocking_command(store_copy):

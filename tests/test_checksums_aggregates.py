@@ -17,9 +17,7 @@ import zarr
 
 from d3dfacs.store.check import check_store
 from d3dfacs.errors import StoreError
-from d3dfacs.ingest import ingest
 from d3dfacs.store import Store
-from d3dfacs.transforms import run
 from d3dfacs.transforms.build_model import open_model
 
 CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])
@@ -30,12 +28,8 @@ CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
 
 
 @pytest.fixture(scope="module")
-def reference(tiny_corpus_factory, tmp_path_factory):
-    url = tmp_path_factory.mktemp("aggregates") / "store"
-    ingest(tiny_corpus_factory(**CORPUS), url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    for step, params in CHAIN:
-        assert not run(store, step, params=params, executor="serial", progress=False).failed
+def reference(store_family):
+    url = store_family.store(CORPUS, CHAIN)
     assert check_store(url, deep=True).ok
     return url
 

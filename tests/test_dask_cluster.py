@@ -19,7 +19,6 @@ import pytest
 
 from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
-from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status
 
 from s3_server import DUMMY_ENV
@@ -99,13 +98,9 @@ def corpus(tiny_corpus_factory):
 
 
 @pytest.fixture(scope="module")
-def serial_store(corpus, tmp_path_factory):
-    """The reference: a local store, rasterised in this process."""
-    url = tmp_path_factory.mktemp("serial") / "store"
-    ingest(corpus, url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    assert not run(store, "rasterise", executor="serial", progress=False).failed
-    return Store.open(url)
+def serial_store(reference_store):
+    """The reference: the session's local store of the corpus, rasterised in process."""
+    return Store.open(reference_store)
 
 
 @pytest.fixture()

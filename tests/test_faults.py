@@ -32,14 +32,10 @@ def corpus(tiny_corpus_factory):
 
 
 @pytest.fixture(scope="module")
-def reference(corpus, tmp_path_factory):
-    """An ingested and rasterised store (do not modify: copy it)."""
-    url = tmp_path_factory.mktemp("reference") / "store"
-    ingest(corpus, url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    assert not run(store, "rasterise", executor="serial", progress=False).failed
-    assert check_store(url).ok
-    return Store.open(url)
+def reference(reference_store):
+    """The session's ingested and rasterised store (do not modify: copy it)."""
+    assert check_store(reference_store).ok
+    return Store.open(reference_store)
 
 
 @pytest.fixture()

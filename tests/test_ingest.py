@@ -295,9 +295,9 @@ def test_info_reproduces_table1_on_paper_preset(tmp_path):
     assert len(report.ingested) == 519 and not report.quarantined
     code, out = run_cli("info", tmp_path / "store", "--table1-csv", tmp_path / "t1.csv")
     assert code == 0
-    reference = pd.read_csv("/work/shared/reference/d3dfacs_table1_au_frequencies.csv") \
-        if Path("/work/shared/reference/d3dfacs_table1_au_frequencies.csv").exists() else \
-        pd.read_csv(Path(__file__).parents[1] / "catalog" / "table1_au_frequencies.csv")
+    # The paper's Table 1, as the repository carries it (catalog/).
+    reference = pd.read_csv(Path(__file__).resolve().parents[1] / "catalog"
+                            / "table1_au_frequencies.csv")
     assert pd.read_csv(tmp_path / "t1.csv").equals(reference)
     printed = [line.split() for line in out.splitlines() if line[:4].strip().isdigit()]
     assert [(int(p[0]), " ".join(p[1:-1]), int(p[-1])) for p in printed] == list(

@@ -31,7 +31,7 @@ FLOORS = {
     "materialise": 11, "splits": 11,
     "evaluation": 12,
     "viewer": 13,
-    "demo": 14, "precompile": 14,
+    "demo": 14, "precompile": 14, "testing": 14,
     "cli": 15,
 }
 OUTSIDE = {"__init__", "__main__"}

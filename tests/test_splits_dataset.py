@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -42,17 +43,24 @@ def test_dataset_items_are_the_rows_of_load(vector_splits):
         d3dfacs.splits.open(vector_splits, fold=7)
 
 
-def test_hf_dataset_is_an_optional_extra(vector_splits):
+def test_hf_dataset_without_the_extra_is_a_one_line_error(vector_splits, monkeypatch):
     ds = d3dfacs.splits.open(vector_splits, fold=1, part="test")
-    try:
-        import datasets  # noqa: F401
-    except ImportError:
-        with pytest.raises(ParameterError, match=r"d3dfacs\[hf\]"):
-            ds.to_hf_dataset()
-        return
+    monkeypatch.setitem(sys.modules, "datasets", None)   # the extra absent: import fails
+    with pytest.raises(ParameterError, match=r"d3dfacs\[hf\]"):
+        ds.to_hf_dataset()
+
+
+def test_hf_dataset_has_every_row_and_label_of_the_fold(vector_splits):
+    datasets = pytest.importorskip("datasets", reason="the 'hf' extra (pip install "
+                                   "'d3dfacs[hf]') is not installed")
+    ds = d3dfacs.splits.open(vector_splits, fold=1, part="test")
     hf = ds.to_hf_dataset()
-    assert len(hf) == len(ds)
-    np.testing.assert_array_equal(np.asarray(hf[0]["x"], np.float32), ds[0][0])
+    assert isinstance(hf, datasets.Dataset) and len(hf) == len(ds) > 0
+    assert {"x", "y", "sequence_id", "subject", "frame"} <= set(hf.column_names)
+    _, _, X_test, y_test = load(vector_splits, fold=1)
+    np.testing.assert_array_equal(np.asarray(hf["x"], np.float32), X_test)
+    np.testing.assert_array_equal(np.asarray(hf["y"], np.int8), y_test)
+    assert list(hf["sequence_id"]) == list(ds.rows["sequence_id"])
 
 
 def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, tmp_path,

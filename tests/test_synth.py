@@ -323,9 +323,9 @@ def test_bad_parameters_raise_parameter_error(tmp_path, kwargs, message):
 # -- the paper design -----------------------------------------------------------
 
 def _table1():
-    shared = Path("/work/shared/reference/d3dfacs_table1_au_frequencies.csv")
+    """The paper's Table 1 (AU totals), as the repository carries it (catalog/)."""
     local = Path(__file__).resolve().parents[1] / "catalog" / "table1_au_frequencies.csv"
-    return pd.read_csv(shared if shared.exists() else local).set_index("au")["total"]
+    return pd.read_csv(local).set_index("au")["total"]
 
 
 def test_paper_design_reproduces_table1():
