@@ -13,6 +13,19 @@ from d3dfacs.testing import (LK_MODEL_CHAIN, PIPELINE_CORPUS, PIPELINE_STEPS, RE
                              StoreFamily)
 
 
+#: Session fixtures that cost minutes of CPU: a test that asks for one (directly
+#: or through another fixture) is in the slow tier, ``pytest -m slow``.
+SLOW_FIXTURES = {"pipeline_corpus", "pipeline_store"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test that needs a :data:`SLOW_FIXTURES` fixture ``slow``, so
+    that ``pytest -m "not slow"`` (the fast tier) never builds one."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def s3():
     """The session's loopback S3 server (``tests/s3_server.py``), shared by the

@@ -14,15 +14,11 @@ COMBOS = ["1+2", "4", "12+25", "26"]
 
 
 @pytest.fixture(scope="module")
-def corpus_store(tmp_path_factory):
-    """3 subjects x 4 sequences x 10 frames, synthesised and ingested with ground truth."""
-    from d3dfacs.ingest.ingest_raw import ingest
-    from d3dfacs.synth import generate_corpus
-    root = tmp_path_factory.mktemp("baseline")
-    generate_corpus(root / "raw", preset="small", seed=0, progress=False, sequences=COMBOS,
-                    n_frames=10, n_vertices=1500, resolution=(64, 80))
-    ingest(root / "raw", root / "store", with_groundtruth=True, workers=1, progress=False)
-    return root / "store"
+def corpus_store(store_family):
+    """3 subjects x 4 sequences x 10 frames, synthesised and ingested with
+    ground truth (the session's; do not modify it)."""
+    return store_family.store(dict(preset="small", seed=0, sequences=COMBOS, n_frames=10,
+                                   n_vertices=1500, resolution=(64, 80)), with_groundtruth=True)
 
 
 def test_chance_f1():
@@ -144,22 +140,14 @@ MODEL_STEPS = ("rasterise", "aam_dense", "register_global", "sample_meshes", "pr
 
 
 @pytest.fixture(scope="module")
-def model_store(tmp_path_factory):
+def model_store(store_family):
     """3 subjects x 4 sequences x 10 frames through the pipeline up to the model."""
-    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
-    from d3dfacs.synth import generate_corpus
-    from d3dfacs.transforms import run
-    root = tmp_path_factory.mktemp("baseline_model")
-    generate_corpus(root / "raw", progress=False, workers=2, **MODEL_CORPUS)
-    ingest(root / "raw", root / "store", with_groundtruth=True, workers=2, progress=False)
-    store = Store.open(root / "store", mode="r+")
-    for step in MODEL_STEPS:
-        report = run(store, step, workers=2, progress=False)
-        assert not report.failed, (step, report.failed)
-    return Store.open(root / "store")
+    return Store.open(store_family.store(MODEL_CORPUS, MODEL_STEPS, with_groundtruth=True,
+                                         workers=2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["loso", "kfold:3"])
 def test_baseline_on_model_parameters_beats_chance(model_store, tmp_path, protocol):
     # The issue's baseline: the dynamic model's b_X parameters, as each

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pandas as pd
+import pytest
 
 from d3dfacs.cli import main
 from d3dfacs.demo import PIPELINE
@@ -10,6 +11,7 @@ from d3dfacs.store import Store
 from d3dfacs.transforms.provenance import status
 
 
+@pytest.mark.slow
 def test_demo_runs_the_main_job_and_ends_with_a_split_and_its_f1_table(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--preset", "tiny", "--quiet"]) == 0

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.stats
 from PIL import Image
 
 from d3dfacs.cli import main
@@ -19,10 +20,8 @@ from d3dfacs.evaluation.model_quality import QUALITY_COLUMNS
 from d3dfacs.evaluation.report import HEADLINE_COLUMNS
 from d3dfacs.evaluation.sources import frame_canonical_mesh
 from d3dfacs.evaluation.tracking import TRACKING_COLUMNS
-from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.registration.warp import identity_warp
 from d3dfacs.store import Store
-from d3dfacs.transforms import run
 
 COMBOS = ["1+2+4+5+20+25", "4+7+17+23", "12+10"]  # three of Table 2's eight
 SHAPE = (256, 320)
@@ -152,17 +151,18 @@ def test_model_quality_on_a_planted_two_mode_shape_space():
 
 # -- the report on a pipeline-run corpus -------------------------------------------------
 
+EVALUATION_CORPUS = dict(preset="small", seed=0, subjects=1, sequences=COMBOS, n_frames=12,
+                         resolution=SHAPE, n_vertices=4000)
+EVALUATION_STEPS = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow")
+
+
 @pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
-    from d3dfacs.synth import generate_corpus
+def corpus(store_family, tmp_path_factory):
+    """A folder with ``store``: EVALUATION_CORPUS run through EVALUATION_STEPS
+    (a private copy: ``evaluated`` runs the model chain in it)."""
     root = tmp_path_factory.mktemp("evaluation")
-    generate_corpus(root / "raw", preset="small", seed=0, subjects=1, sequences=COMBOS,
-                    n_frames=12, resolution=SHAPE, n_vertices=4000, progress=False)
-    ingest(root / "raw", root / "store", with_groundtruth=True, workers=1, progress=False)
-    store = Store.open(root / "store", mode="r+")
-    for step in ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow"):
-        report = run(store, step, executor="serial", progress=False)
-        assert not report.failed, report.failed
+    store_family.copy(store_family.store(EVALUATION_CORPUS, EVALUATION_STEPS,
+                                         with_groundtruth=True), root / "store")
     return root
 
 
@@ -176,6 +176,7 @@ def evaluated(corpus):
     return result, before, store.refresh()
 
 
+@pytest.mark.slow
 def test_compute_runs_the_missing_model_chain(evaluated):
     result, before, store = evaluated
     assert not {"procrustes_aam_dense", "model_default"} & before
@@ -186,6 +187,7 @@ def test_compute_runs_the_missing_model_chain(evaluated):
     assert "model_quality" in result.tables
 
 
+@pytest.mark.slow
 def test_aam_tps_tracks_landmarks_better_than_lk_on_every_sequence(evaluated):
     means = evaluated[0].tables["tracking_per_sequence"]
     wide = means.pivot(index="sequence_id", columns="method", values="mean_error_px_1024")
@@ -193,6 +195,7 @@ def test_aam_tps_tracks_landmarks_better_than_lk_on_every_sequence(evaluated):
     assert (wide["aam_tps"] < wide["lk"]).all(), wide
 
 
+@pytest.mark.slow
 def test_lk_drifts(evaluated):
     # chained flow accumulates error: the last frames are worse than the first ones
     frames = evaluated[0].tables["tracking_per_frame"]
@@ -202,6 +205,7 @@ def test_lk_drifts(evaluated):
         assert rows.iloc[-3:].mean() > rows.iloc[:3].mean(), (sid, rows.tolist())
 
 
+@pytest.mark.slow
 def test_errors_are_scaled_to_1024_rows(evaluated, corpus):
     frames = evaluated[0].tables["tracking_per_frame"]
     np.testing.assert_allclose(frames["error_px_1024"], frames["error_px"] * 1024 / SHAPE[0])
@@ -213,11 +217,13 @@ def test_errors_are_scaled_to_1024_rows(evaluated, corpus):
     np.testing.assert_allclose(ours.sort_values("frame_index")["error_px"], stored, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_aam_flow_dense_error_below_aam_tps(evaluated):
     head = evaluated[0].headline.set_index("method")
     assert head.loc["aam_flow", "dense_mean_mm"] < head.loc["aam_tps", "dense_mean_mm"], head
 
 
+@pytest.mark.slow
 def test_neutral_frame_dense_error_is_zero_for_every_method(evaluated):
     frames = evaluated[0].tables["dense_per_frame"]
     neutral = frames[frames["is_neutral"]]
@@ -230,6 +236,7 @@ def test_neutral_frame_dense_error_is_zero_for_every_method(evaluated):
     assert (moving.groupby("method")["mean_mm"].mean() > 0.1).all()  # the measure does see
 
 
+@pytest.mark.slow
 def test_a_frame_registered_to_itself_scores_zero(corpus):
     store = Store.open(corpus / "store")
     sequence = store.table("sequences").iloc[0]
@@ -240,6 +247,7 @@ def test_a_frame_registered_to_itself_scores_zero(corpus):
     assert np.nanmax(error) == 0.0
 
 
+@pytest.mark.slow
 def test_table2_lists_the_store_combos_beside_the_paper(evaluated):
     table = evaluated[0].tables["table2"]
     paper = paper_table2().set_index("sequence")
@@ -250,6 +258,7 @@ def test_table2_lists_the_store_combos_beside_the_paper(evaluated):
         assert row.lk_over_aam_tps == pytest.approx(row.lk_px_1024 / row.aam_tps_px_1024)
 
 
+@pytest.mark.slow
 def test_report_files_exist_and_parse(evaluated):
     result = evaluated[0]
     text = result.report_path.read_text()
@@ -301,6 +310,7 @@ def test_report_files_exist_and_parse(evaluated):
         assert 300 <= width <= 4000 and 200 <= height <= 4000, (png.name, image.size)
 
 
+@pytest.mark.slow
 def test_cli_prints_the_report_path_the_headline_and_what_is_missing(corpus, tmp_path, capsys):
     code = main(["evaluate", str(corpus / "store"), "--out", str(tmp_path / "r"),
                  "--methods", "lk,aam_tps", "--where", "12+10", "--model", "absent",
@@ -315,6 +325,7 @@ def test_cli_prints_the_report_path_the_headline_and_what_is_missing(corpus, tmp
     assert "Model `absent` is not built" in (tmp_path / "r" / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_bad_arguments_raise_parameter_errors(corpus, tmp_path):
     with pytest.raises(ParameterError, match="unknown"):
         evaluate(corpus / "store", methods="lk,sift", out=tmp_path)
@@ -340,6 +351,7 @@ def test_similarity_fit_agrees_with_scikit_image():
     np.testing.assert_allclose(ours, theirs(source), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_reference_rows_score_what_the_ground_truth_says(evaluated, corpus):
     from skimage.transform import SimilarityTransform
     result = evaluated[0]
@@ -366,6 +378,7 @@ def test_reference_rows_score_what_the_ground_truth_says(evaluated, corpus):
     assert head.loc["similarity_oracle", "dense_mean_mm"] < head.loc["identity", "dense_mean_mm"]
 
 
+@pytest.mark.slow
 def test_table2_means_exclude_the_annotated_frames(evaluated, corpus):
     result = evaluated[0]
     store = Store.open(corpus / "store")
@@ -395,10 +408,19 @@ def test_mean_ci_and_paired_test_agree_with_scipy():
     assert np.isnan(mean_ci([3.0])[1])
 
 
-def test_cli_evaluate_over_seeds_reports_cis_and_orderings(corpus, tmp_path, capsys):
-    code = main(["evaluate", str(corpus / "store"), "--seed-store", str(corpus / "store"),
-                 "--out", str(tmp_path / "r"), "--frame-step", "6", "--figure4", "0",
-                 "--model", "absent", "--quiet"])
+@pytest.fixture(scope="module")
+def seed1_store(store_family):
+    """EVALUATION_CORPUS under corpus seed 1, with the two methods the seeds test compares."""
+    return store_family.store({**EVALUATION_CORPUS, "seed": 1}, ("rasterise", "lk", "aam_tps"),
+                              with_groundtruth=True)
+
+
+@pytest.mark.slow
+def test_cli_evaluate_over_seeds_reports_cis_and_orderings(corpus, seed1_store, tmp_path,
+                                                           capsys):
+    code = main(["evaluate", str(corpus / "store"), "--seed-store", str(seed1_store),
+                 "--methods", "lk,aam_tps", "--out", str(tmp_path / "r"), "--frame-step", "6",
+                 "--figure4", "0", "--model", "absent", "--quiet"])
     out = capsys.readouterr().out
     assert code == 0 and "95% CI" in out
     text = (tmp_path / "r" / "report.md").read_text()
@@ -407,7 +429,18 @@ def test_cli_evaluate_over_seeds_reports_cis_and_orderings(corpus, tmp_path, cap
     seeds = pd.read_csv(tmp_path / "r" / "table2_seeds.csv")
     assert set(seeds["method"]) >= {"aam_tps", "lk", "identity", "similarity_oracle"}
     assert (seeds["n_seeds"] == 2).all()
-    single = pd.read_csv(tmp_path / "r" / "seed_0" / "table2.csv").set_index("combo")
-    for row in seeds[seeds["method"] == "lk"].itertuples():
-        assert row.mean == pytest.approx(single.loc[row.combo, "lk_px_1024"])
+    single = [pd.read_csv(tmp_path / "r" / f"seed_{k}" / "table2.csv").set_index("combo")
+              for k in (0, 1)]
+    # The same combos under both seeds, but other faces and motions: other errors.
+    assert list(single[0].index) == list(single[1].index) == COMBOS
+    for method in ("lk", "aam_tps"):
+        column = f"{method}_px_1024"
+        assert (single[0][column] != single[1][column]).all(), method
+        for row in seeds[seeds["method"] == method].itertuples():
+            values = [s.loc[row.combo, column] for s in single]
+            # The seed aggregate: the mean of the two, inside its 95% t interval.
+            assert row.mean == pytest.approx(np.mean(values))
+            assert row.ci_low < row.mean < row.ci_high
+            half = scipy.stats.t.ppf(0.975, 1) * np.std(values, ddof=1) / np.sqrt(2)
+            assert row.ci_high - row.mean == pytest.approx(half)
     assert (tmp_path / "r" / "orderings_table2.csv").exists()
