@@ -48,17 +48,13 @@ def _kind(chunk: Path) -> str:
 
 def detection(flips: int, swaps: int, seed: int) -> None:
     from d3dfacs.store.check import check_store
-    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
-    from d3dfacs.synth import generate_corpus
-    from d3dfacs.transforms import run
+    from d3dfacs.testing import build_corpus, build_store
 
     with tempfile.TemporaryDirectory() as folder:
         raw, url = Path(folder) / "raw", Path(folder) / "store"
-        generate_corpus(raw, preset="tiny", seed=0, progress=False, n_frames=3,
-                        sequences=["12", "26+25"])
-        ingest(raw, url, workers=1, progress=False)
-        run(Store.open(url, mode="r+"), "rasterise", executor="serial", progress=False)
+        build_corpus(raw, n_frames=3, sequences=["12", "26+25"])
+        build_store(raw, url, steps=["rasterise"])
         store = Store.open(url)
         chunks = _chunks(url, store)
         assert check_store(url, deep=True).ok
