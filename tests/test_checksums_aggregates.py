@@ -20,16 +20,13 @@ from d3dfacs.errors import StoreError
 from d3dfacs.store import Store
 from d3dfacs.transforms.build_model import open_model
 
-CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])
-#: The cheapest chain to a model: LK's registration only.
-CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
-         ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
-         ("build_model", {"method": "lk"})]
 
 
 @pytest.fixture(scope="module")
-def reference(store_family):
-    url = store_family.store(CORPUS, CHAIN)
+def reference(lk_model_store):
+    """The session's 2 x 2 x 4-frame store through d3dfacs.testing.LK_MODEL_CHAIN
+    (the cheapest chain to a model: LK's registration only)."""
+    url = lk_model_store
     assert check_store(url, deep=True).ok
     return url
 

@@ -162,7 +162,7 @@ def corpus(store_family, tmp_path_factory):
     (a private copy: ``evaluated`` runs the model chain in it)."""
     root = tmp_path_factory.mktemp("evaluation")
     store_family.copy(store_family.store(EVALUATION_CORPUS, EVALUATION_STEPS,
-                                         with_groundtruth=True), root / "store")
+                                         with_groundtruth=True, workers=2), root / "store")
     return root
 
 
@@ -412,7 +412,7 @@ def test_mean_ci_and_paired_test_agree_with_scipy():
 def seed1_store(store_family):
     """EVALUATION_CORPUS under corpus seed 1, with the two methods the seeds test compares."""
     return store_family.store({**EVALUATION_CORPUS, "seed": 1}, ("rasterise", "lk", "aam_tps"),
-                              with_groundtruth=True)
+                              with_groundtruth=True, workers=2)
 
 
 @pytest.mark.slow

@@ -217,19 +217,12 @@ def test_page_draws_texture_landmarks_meshes_and_filters(server, browser, pipeli
 #: Each payload marks the page if it ever runs as markup: a global and the title.
 PAYLOAD = "<img src=x onerror=\"window.pwned=(window.pwned||0)+1;document.title='pwned'\">"
 #: The cheapest chain to a model: LK's registration only.
-LK_CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])
-LK_CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
-            ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
-            ("build_model", {"method": "lk"})]
-
-
 @pytest.fixture(scope="module")
-def tampered(store_family, tmp_path_factory):
+def tampered(store_family, lk_model_store, tmp_path_factory):
     """A small store whose catalogue was edited behind d3dfacs' back: a model,
     a mesh stage and a landmark stage whose ``derived.step`` is markup."""
     from d3dfacs.store import Store
-    url = store_family.copy(store_family.store(LK_CORPUS, LK_CHAIN),
-                            tmp_path_factory.mktemp("tampered") / "store")
+    url = store_family.copy(lk_model_store, tmp_path_factory.mktemp("tampered") / "store")
     store = Store.open(url, mode="r+")
     derived = store.table("derived")
     forged = []
