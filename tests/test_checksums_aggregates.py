@@ -21,7 +21,6 @@ from d3dfacs.store import Store
 from d3dfacs.transforms.build_model import open_model
 
 
-
 @pytest.fixture(scope="module")
 def reference(lk_model_store):
     """The session's 2 x 2 x 4-frame store through d3dfacs.testing.LK_MODEL_CHAIN
