@@ -19,11 +19,13 @@ import pytest
 
 from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
+from d3dfacs.testing import REFERENCE_CORPUS
 from d3dfacs.transforms.provenance import status
 
 from s3_server import DUMMY_ENV
 
-CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])  # as test_s3
+#: 2 subjects x ("12", "26+25") x 4 frames (as test_s3): the session's reference_store.
+CORPUS = REFERENCE_CORPUS
 #: Seconds each task sleeps on the workers, so a run lasts long enough to
 #: kill a worker half-way (``D3DFACS_TASK_DELAY_S``, read by the runner).
 TASK_DELAY_S = 3.0

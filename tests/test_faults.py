@@ -19,10 +19,12 @@ from d3dfacs.cli import main
 from d3dfacs.errors import StoreError
 from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
+from d3dfacs.testing import REFERENCE_CORPUS
 from d3dfacs.transforms import run
 from d3dfacs.transforms.provenance import status
 
-CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])
+#: 2 subjects x ("12", "26+25") x 4 frames: the corpus of the session's reference_store.
+CORPUS = REFERENCE_CORPUS
 ALL = {"Eva/12", "Eva/26+25", "Joe/12", "Joe/26+25"}
 
 

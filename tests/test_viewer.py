@@ -216,7 +216,8 @@ def test_page_draws_texture_landmarks_meshes_and_filters(server, browser, pipeli
 
 #: Each payload marks the page if it ever runs as markup: a global and the title.
 PAYLOAD = "<img src=x onerror=\"window.pwned=(window.pwned||0)+1;document.title='pwned'\">"
-#: The cheapest chain to a model: LK's registration only.
+
+
 @pytest.fixture(scope="module")
 def tampered(store_family, lk_model_store, tmp_path_factory):
     """A small store whose catalogue was edited behind d3dfacs' back: a model,
