@@ -154,7 +154,9 @@ def test_au26_synthesis_moves_the_chin_most(pipeline_store):
     # within-subject vertex error vs ground truth 1.45 vs 0.80 mm).
     assert moved[chin].mean() > 1.5 * moved[brow].mean(), (moved[chin].mean(), moved[brow].mean())
     assert moved.max() > 2.0                       # mm: a visible jaw drop
-    assert chin[np.argmax(moved)] or t[np.argmax(moved)] < np.median(t)
+    # The vertex that moves most is on the chin (measured: at the 0.1% t
+    # quantile, 5.4 mm).
+    assert chin[np.argmax(moved)], t[np.argmax(moved)]
 
 
 def test_model_commands_write_tables_figures_and_meshes(pipeline_store, tmp_path, capsys):
