@@ -22,6 +22,7 @@ import shutil
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence, Union
 
+from .errors import StoreError
 from .names import PIPELINE
 
 #: The tiny preset (seed 0): 2 subjects x 3 sequences x 10 frames.
@@ -66,8 +67,9 @@ def build_corpus(root: "str | os.PathLike", workers: int = 1, **params) -> Path:
 
 def run_steps(url: "str | os.PathLike", steps: Iterable[Step], *, workers: int = 1) -> Path:
     """Run ``steps`` in order on the store at ``url`` (in this process when
-    ``workers`` is 1, else on that many processes); raise ``AssertionError``
-    naming the step and the failed sequences if any fails."""
+    ``workers`` is 1, else on that many processes); raise a
+    :class:`~d3dfacs.errors.StoreError` naming the store, the step and the
+    failed sequences if any fails (a fixture must not hand on half a store)."""
     from .store import Store
     from .transforms import run
     store = Store.open(url, mode="r+")
@@ -76,7 +78,8 @@ def run_steps(url: "str | os.PathLike", steps: Iterable[Step], *, workers: int =
         executor = {"executor": "serial"} if workers == 1 else {"workers": workers}
         report = run(store, name, params=dict(params), progress=False, **executor)
         if report.failed:
-            raise AssertionError(f"{name} {dict(params)} failed on {dict(report.failed)}")
+            raise StoreError(f"{url}: step {name} {dict(params)} failed on "
+                             f"{sorted(report.failed)}: {next(iter(report.failed.values()))}")
         store = store.refresh()
     return Path(url)
 
@@ -85,12 +88,13 @@ def build_store(corpus: "str | os.PathLike", url: "str | os.PathLike", *,
                 steps: Sequence[Step] = (), with_groundtruth: bool = False,
                 workers: int = 1) -> Path:
     """Ingest ``corpus`` into a new store at ``url``, then run ``steps``
-    (:func:`run_steps`). Returns ``url`` as a Path."""
+    (:func:`run_steps`). Returns ``url`` as a Path; a quarantined sequence
+    raises :class:`~d3dfacs.errors.StoreError`."""
     from .ingest.ingest_raw import ingest
     report = ingest(corpus, url, with_groundtruth=with_groundtruth, workers=workers,
                     progress=False)
     if report.quarantined:
-        raise AssertionError(f"ingest of {corpus} quarantined {sorted(report.quarantined)}")
+        raise StoreError(f"{url}: ingest of {corpus} quarantined {sorted(report.quarantined)}")
     return run_steps(url, steps, workers=workers)
 
 

@@ -13,9 +13,11 @@ from d3dfacs.testing import (LK_MODEL_CHAIN, PIPELINE_CORPUS, PIPELINE_STEPS, RE
                              StoreFamily)
 
 
-#: Session fixtures that cost minutes of CPU: a test that asks for one (directly
-#: or through another fixture) is in the slow tier, ``pytest -m slow``.
-SLOW_FIXTURES = {"pipeline_corpus", "pipeline_store"}
+#: Fixtures that make a test slow: the pipeline-sized stores (minutes of CPU
+#: once per session), the loopback S3 server, a Dask cluster and a browser
+#: (processes of their own). A test that asks for one, directly or through
+#: another fixture, is in the slow tier (``pytest -m slow``).
+SLOW_FIXTURES = {"pipeline_corpus", "pipeline_store", "s3", "cluster", "browser"}
 
 
 def pytest_collection_modifyitems(config, items):
