@@ -76,6 +76,7 @@ def _wait_for_writer(store_path, process, timeout_s: float = 120.0) -> None:
 
 # -- two ingests at once ----------------------------------------------------------------
 
+@pytest.mark.slow
 def test_two_concurrent_ingests_keep_every_sequence(raw_copy, tmp_path):
     """Main: 3-8 of 18 sequences dropped, both exit 0 (no lock, lost updates)."""
     url = tmp_path / "store"
@@ -94,6 +95,7 @@ def test_two_concurrent_ingests_keep_every_sequence(raw_copy, tmp_path):
     assert any("6 unchanged" in out for out, _ in outputs)
 
 
+@pytest.mark.slow
 def test_two_concurrent_ingests_of_other_subjects_keep_both_subjects_metadata(raw_copy, tmp_path):
     """Issue 26: the later ingest set the earlier RAW's subjects' facs_expert,
     sex and age to null (it rebuilt the subjects table from its own RAW)."""
@@ -190,6 +192,7 @@ def _dead_pid() -> int:
     return process.pid
 
 
+@pytest.mark.slow
 def test_stale_lock_takeover_race_loses_no_commit(store_copy):
     """Main: rm-then-create takeover let two writers in (commits lost)."""
     holder = {"host": os.uname().nodename, "pid": _dead_pid(), "command": "crashed",
@@ -230,6 +233,7 @@ def _summary_rows(url) -> pd.DataFrame:
     return Store.open(url).table("ingest_errors")
 
 
+@pytest.mark.slow
 def test_huge_frame_number_is_O_frames_and_keeps_the_corpus(raw_copy, tmp_path):
     """Main: set(range(first, last)) over the frame numbers: a 23 GB bomb.
     Run under a 3 GB address-space limit so the old code fails fast."""
@@ -254,6 +258,7 @@ def test_huge_frame_number_is_O_frames_and_keeps_the_corpus(raw_copy, tmp_path):
     assert 900000000 in set(frames["frame"])
 
 
+@pytest.mark.slow
 def test_non_utf8_names_are_reported_and_skipped(raw_copy, tmp_path, capsys):
     """Main: a crash, 0 of 6 ingested, reruns the same."""
     base = os.fsencode(raw_copy)
@@ -271,6 +276,7 @@ def test_non_utf8_names_are_reported_and_skipped(raw_copy, tmp_path, capsys):
     assert check_store(url).ok
 
 
+@pytest.mark.slow
 def test_coding_sheet_latin1_byte_and_missing_column(raw_copy, tmp_path):
     """Main: the whole ingest aborted."""
     sheet = raw_copy / "facs_coding.csv"
@@ -319,6 +325,7 @@ def _kind(chunk) -> str:
     return str(chunk).split("/c/")[0].rsplit("/", 1)[-1]
 
 
+@pytest.mark.slow
 def test_repair_on_a_store_with_ingest_errors_plans_then_works(raw_copy, tmp_path, capsys):
     """Main: crash (line became NaN) after prefixes were already moved."""
     texture = _first_frame(raw_copy / "Joe" / "1").with_suffix(".bmp")
@@ -355,6 +362,7 @@ print(sorted(report.computed))
 """
 
 
+@pytest.mark.slow
 def test_repair_beside_a_run_reverts_nothing(store_copy):
     """Main: repair read and replaced whole tables outside the lock, reverting
     the run's committed rows."""
@@ -386,6 +394,7 @@ def _all_chunks(store_path) -> list:
     return [c for p in prefixes for c in _chunks(store_path, p)]
 
 
+@pytest.mark.slow
 def test_single_bit_flips_are_all_detected(store_copy):
     """Main: 68% of flips silently wrong, check --deep OK."""
     rng = random.Random(16)
@@ -482,6 +491,7 @@ print(reads, wrong, errors)
 """
 
 
+@pytest.mark.slow
 def test_reader_on_an_old_version_while_a_run_reverts_a_parameter(store_copy):
     """Main: begin_prefix erased a prefix an older version still named (9 of 502
     reads wrong, 2 errors); here the old prefixes are never touched."""
@@ -527,6 +537,7 @@ def test_catalogue_subject_with_dotdot_is_refused_everywhere(store_copy, tmp_pat
     assert not any(p.name.endswith(".npz") for p in tmp_path.rglob("*"))
 
 
+@pytest.mark.slow
 def test_out_folders_with_user_files_are_refused(store_copy, tmp_path, capsys):
     """Main: README.md / splits.json replaced; --overwrite deleted any folder."""
     for command in (["splits", store_copy, "--min-count", "1", "--out"],
@@ -553,6 +564,7 @@ def test_out_folders_with_user_files_are_refused(store_copy, tmp_path, capsys):
 
 # -- environment errors and exit codes ---------------------------------------------------------
 
+@pytest.mark.slow
 def test_unreachable_s3_endpoint_is_one_line(capsys):
     code, _, err = _cli("info", "s3://no-bucket/store", "--storage-option",
                         "endpoint_url=http://127.0.0.1:9", "--storage-option",
@@ -560,6 +572,7 @@ def test_unreachable_s3_endpoint_is_one_line(capsys):
     assert code != 0 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 def test_disk_full_is_one_line(corpus, tmp_path):
     from test_faults import _fill, _small_disk
     with _small_disk(tmp_path / "disk", "6m") as disk:
@@ -576,6 +589,7 @@ def test_disk_full_is_one_line(corpus, tmp_path):
     assert "no space left" in result.stderr.lower(), result.stderr
 
 
+@pytest.mark.slow
 def test_run_exits_nonzero_when_blocked_and_names_the_unblocking_command(store_copy):
     store = Store.open(store_copy, mode="r+")
     store.replace_derived(store.table("derived").iloc[:0], step="rasterise")

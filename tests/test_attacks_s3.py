@@ -24,6 +24,7 @@ def corpus(tiny_corpus_factory):
     return tiny_corpus_factory(**CORPUS)
 
 
+@pytest.mark.slow
 def test_two_concurrent_ingests_on_s3(corpus, s3):
     url = f"s3://{s3.new_bucket()}/store"
     command = CLI + ["ingest", str(corpus), url, "--workers", "1", "--batch-size", "1",
@@ -53,6 +54,7 @@ def s3_store(corpus, s3):
     return url
 
 
+@pytest.mark.slow
 def test_stale_lock_takeover_race_on_s3(s3_store, s3):
     """Main: 1 of 4 commits lost on S3 (delete-then-create takeover)."""
     store = Store.open(s3_store, storage_options=s3.storage_options, mode="r+")

@@ -26,6 +26,7 @@ def test_chance_f1():
     assert np.isnan(chance_f1([0.0])[0])
 
 
+@pytest.mark.slow
 def test_baseline_beats_chance_on_synthetic_landmarks(corpus_store, tmp_path):
     result = make_splits(corpus_store, "loso", out=tmp_path, min_count=3, frames="apex:2",
                          features="groundtruth-landmarks@neutral")
@@ -53,6 +54,7 @@ def test_baseline_beats_chance_on_synthetic_landmarks(corpus_store, tmp_path):
     assert (tmp_path / "baseline_f1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_raw_landmarks_are_harder_than_neutral_relative(corpus_store, tmp_path):
     # Without removing head motion and identity, the same learner does worse:
     # the @neutral rule is what makes the features comparable across subjects.
@@ -75,6 +77,7 @@ def test_no_positive_in_a_test_fold_gives_nan_auc():
     assert auc[1] == 1.0 and f1[1] == 1.0
 
 
+@pytest.mark.slow
 def test_baseline_with_an_au_missing_from_one_test_fold(tmp_path):
     from test_splits import build_store
     # AU 4 only in Eva and Joe: Gwenda's fold has no positive of it.
@@ -92,12 +95,14 @@ def test_baseline_with_an_au_missing_from_one_test_fold(tmp_path):
     assert row["n_folds"] == 2 and np.isfinite(row["auc"])
 
 
+@pytest.mark.slow
 def test_baseline_needs_features(corpus_store, tmp_path):
     make_splits(corpus_store, "loso", out=tmp_path, min_count=3)
     with pytest.raises(ParameterError, match="no features"):
         run_baseline(tmp_path)
 
 
+@pytest.mark.slow
 def test_commands(corpus_store, tmp_path, capsys):
     out = tmp_path / "k3"
     assert main(["splits", str(corpus_store), "--protocol", "kfold:3", "--frames", "peak",
@@ -114,6 +119,7 @@ def test_commands(corpus_store, tmp_path, capsys):
     assert "K=4 is more than the 3 subjects" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
     from d3dfacs.splits import iter_batches, load_labelled
     from d3dfacs.store import Store

@@ -71,6 +71,7 @@ def _mean_f1(directory, **kwargs) -> float:
     return float(run_baseline(directory, write=False, **kwargs).set_index("au").at["mean", "f1"])
 
 
+@pytest.mark.slow
 def test_neutral_differencing_removes_the_planted_identity(planted, tmp_path):
     relative = make_splits(planted, "kfold:3", out=tmp_path / "rel", aus=AUS, frames="apex:1",
                            features="model:planted@neutral")
@@ -93,6 +94,7 @@ def test_neutral_differencing_removes_the_planted_identity(planted, tmp_path):
     assert f1_rel > f1_raw + 0.25
 
 
+@pytest.mark.slow
 def test_training_fold_pca_drops_the_noise_tail(planted, tmp_path):
     make_splits(planted, "kfold:3", out=tmp_path, aus=AUS, frames="apex:1",
                 features="model:planted@neutral")
@@ -107,6 +109,7 @@ def test_training_fold_pca_drops_the_noise_tail(planted, tmp_path):
     assert f1_cv >= f1_all
 
 
+@pytest.mark.slow
 def test_choose_components_sees_only_the_training_rows():
     # Planted: 3 informative dimensions among 30; the test rows' labels are
     # scrambled, so a selection that looked at them could not pick a small k
@@ -138,6 +141,7 @@ def test_principal_projection_is_the_training_pca():
     assert principal_projection(X_train[:3], X_test, 5)[0].shape == (3, 2)
 
 
+@pytest.mark.slow
 def test_fixed_components_and_bad_values(planted, tmp_path):
     make_splits(planted, "kfold:3", out=tmp_path, aus=AUS, frames="apex:1",
                 features="model:planted@neutral")
@@ -168,6 +172,7 @@ def test_fit_fold_with_pca_matches_a_manual_pipeline():
     assert np.isfinite(f1).all()
 
 
+@pytest.mark.slow
 def test_command_components_option(planted, tmp_path, capsys):
     from d3dfacs.cli import main
     make_splits(planted, "kfold:3", out=tmp_path, aus=AUS, frames="apex:1",

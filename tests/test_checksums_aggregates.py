@@ -48,6 +48,7 @@ def _chunk_files(path, prefix: str) -> list:
     return [base / key for key in objects if not key.endswith("zarr.json")]
 
 
+@pytest.mark.slow
 def test_model_and_procrustes_arrays_end_with_crc32c(reference):
     for step in ("procrustes_lk", "model_default"):
         base = reference / "zarr" / _aggregate(reference, step)
@@ -61,6 +62,7 @@ def test_model_and_procrustes_arrays_end_with_crc32c(reference):
             base.relative_to(reference / "zarr")))) == sorted(recorded)
 
 
+@pytest.mark.slow
 def test_every_bit_flip_in_model_and_procrustes_chunks_is_detected(store_copy):
     """Main: 0 of these flips detected, most read back silently wrong."""
     rng = random.Random(26)
@@ -95,6 +97,7 @@ def test_every_bit_flip_in_model_and_procrustes_chunks_is_detected(store_copy):
     assert check_store(store_copy, deep=True).ok
 
 
+@pytest.mark.slow
 def test_arrays_of_an_older_store_without_crc32c_are_decoded(store_copy):
     """An array written before its transform used crc32c (what procrustes and
     build_model wrote before issue 26): its chunks' last 4 bytes were recorded

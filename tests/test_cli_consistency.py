@@ -75,6 +75,7 @@ def test_ingest_of_nothing_is_an_error_and_creates_nothing(tmp_path, make):
     assert not (tmp_path / "store").exists()
 
 
+@pytest.mark.slow
 def test_verbose_logs_the_commits(tiny_corpus, tmp_path):
     root = logging.getLogger()
     handlers = list(root.handlers)

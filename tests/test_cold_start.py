@@ -36,6 +36,7 @@ def test_raw_format_writers_and_helpers_do_not_import_numba(tmp_path):
         "numba": False, "d3dfacs.io._obj_kernels": False}
 
 
+@pytest.mark.slow
 def test_read_obj_still_loads_its_kernels(tmp_path):
     code = ("from d3dfacs.io.obj import read_obj\n"
             "mesh = read_obj(b'v 0 0 0\\nv 1 0 0\\nv 0 1 0\\nf 1 2 3\\n')\n"
@@ -44,6 +45,7 @@ def test_read_obj_still_loads_its_kernels(tmp_path):
         "d3dfacs.io._obj_kernels": True}
 
 
+@pytest.mark.slow
 def test_synth_does_not_import_the_obj_reader_or_the_store(tmp_path):
     code = ("from d3dfacs.cli import main\n"
             f"assert main(['synth', {str(tmp_path / 'raw')!r}, '--n-subjects', '1', "
@@ -52,6 +54,7 @@ def test_synth_does_not_import_the_obj_reader_or_the_store(tmp_path):
     assert _imported(code, tmp_path / "kernels", modules) == {m: False for m in modules}
 
 
+@pytest.mark.slow
 def test_rasterise_step_does_not_import_the_registration_steps(tmp_path):
     code = "from d3dfacs.transforms import get_transform\nget_transform('rasterise')"
     modules = ["d3dfacs.registration", "d3dfacs.transforms.views", "d3dfacs.transforms.aam_tps",

@@ -148,6 +148,7 @@ def _rasterise_prefixes_on_storage(store: Store) -> set[str]:
     return {p for p in store._array_prefixes() if p.split("/")[3] == "rasterise"}
 
 
+@pytest.mark.slow
 def test_cluster_run_on_s3_is_bit_identical_to_serial(corpus, s3, serial_store, cluster):
     url, options = _s3_store(corpus, s3)
     result = subprocess.run(_run_command(url, s3, cluster), capture_output=True, text=True,
@@ -160,6 +161,7 @@ def test_cluster_run_on_s3_is_bit_identical_to_serial(corpus, s3, serial_store, 
         store.table("derived")["array_path"])
 
 
+@pytest.mark.slow
 def test_killed_worker_mid_run_loses_and_duplicates_nothing(corpus, s3, serial_store, cluster):
     url, options = _s3_store(corpus, s3)
     watcher = Store.open(url, storage_options=options)

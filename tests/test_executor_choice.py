@@ -38,6 +38,7 @@ def _run_python(code: str, env: dict) -> str:
     return done.stdout.strip()
 
 
+@pytest.mark.slow
 def test_numba_kernels_cache_in_the_user_cache_folder_not_the_package(tmp_path):
     env = {k: v for k, v in os.environ.items()
            if k not in ("NUMBA_CACHE_DIR", "D3DFACS_NUMBA_CACHE_DIR")}
@@ -59,6 +60,7 @@ def test_numba_kernels_cache_in_the_user_cache_folder_not_the_package(tmp_path):
     assert _index_files(folder) == first
 
 
+@pytest.mark.slow
 def test_d3dfacs_override_wins_over_xdg(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
@@ -94,6 +96,7 @@ def two_sequence_store(tiny_corpus_factory, tmp_path_factory):
     return d3dfacs.open_store(store_path, mode="r+")
 
 
+@pytest.mark.slow
 def test_small_job_runs_in_process_and_explicit_workers_override(two_sequence_store):
     from d3dfacs.names import RASTERISE
     from d3dfacs.transforms import run

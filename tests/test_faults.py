@@ -111,6 +111,7 @@ def test_clean_store_passes(reference, capsys):
     assert code == 0 and "OK: no damage found" in out and "8 prefixes" in out
 
 
+@pytest.mark.slow
 def test_deleted_chunk(corpus, reference, damaged, capsys):
     prefix = _prefix(reference, "Joe/12")
     chunk = _a_chunk(damaged / "zarr" / prefix / "texture")
@@ -129,6 +130,7 @@ def test_deleted_chunk(corpus, reference, damaged, capsys):
     assert set(Store.open(damaged).table("sequences")["sequence_id"]) == ALL
 
 
+@pytest.mark.slow
 def test_truncated_parquet(reference, damaged, capsys):
     current = json.loads((damaged / "catalog" / "CURRENT").read_text())
     table = damaged / "catalog" / current["tables"]["derived"]["path"]
@@ -177,6 +179,7 @@ def test_current_points_at_missing_version(reference, damaged, capsys):
     _arrays_equal(store, reference, store.table("sequences")["array_prefix"])
 
 
+@pytest.mark.slow
 def test_table_checksum_mismatch(reference, damaged, capsys):
     import pyarrow.parquet as pq
     current = json.loads((damaged / "catalog" / "CURRENT").read_text())
@@ -192,6 +195,7 @@ def test_table_checksum_mismatch(reference, damaged, capsys):
     _assert_intact_except(damaged, reference)
 
 
+@pytest.mark.slow
 def test_incomplete_derived_prefix(reference, damaged, capsys):
     prefix = _prefix(reference, "Joe/26+25", "rasterise")
     meta = damaged / "zarr" / prefix / "zarr.json"
@@ -222,6 +226,7 @@ def test_deep_check_finds_garbled_chunk(reference, damaged, capsys):
 
 # -- two runs at once ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_two_concurrent_runs_leave_a_consistent_store(reference, damaged):
     # The copy, without its rasterise rows: both commands have all 4 to do.
     store = Store.open(damaged, mode="r+")
@@ -275,6 +280,7 @@ def _fill(disk, leave_bytes: int):
     return filler
 
 
+@pytest.mark.slow
 def test_disk_full_during_ingest(corpus, reference, tmp_path):
     with _small_disk(tmp_path / "disk") as disk:
         url = disk / "store"
@@ -299,6 +305,7 @@ def test_disk_full_during_ingest(corpus, reference, tmp_path):
         _arrays_equal(store, reference, store.table("sequences")["array_prefix"])
 
 
+@pytest.mark.slow
 def test_disk_full_during_transform(corpus, reference, tmp_path):
     with _small_disk(tmp_path / "disk", "16m") as disk:
         url = disk / "store"

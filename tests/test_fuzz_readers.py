@@ -140,6 +140,7 @@ def _obj_vertices_plainly(data: bytes) -> np.ndarray:
     return np.array([[float(x) for x in row] for row in rows], dtype=np.float64).reshape(-1, 3)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(mutated(VALID["obj"]))
 def test_fuzz_read_obj(data):
@@ -249,6 +250,7 @@ def _expected_by_bytes(names: list[bytes]) -> tuple[dict, set]:
     return found, rejected
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.lists(st.one_of(FRAME_NAMES, NAME_BYTES), min_size=1, max_size=6, unique=True))
 def test_fuzz_file_names(names):
@@ -286,6 +288,7 @@ def _read_sheet_bytes(data: bytes):
             assert parse_facs(combo).canonical == combo
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.one_of(mutated(VALID["sheet"]), st.text(max_size=200).map(str.encode)))
 def test_fuzz_read_coding_sheet(data):

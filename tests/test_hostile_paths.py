@@ -180,6 +180,7 @@ def test_tampered_array_prefix_is_refused(rasterised, tmp_path):
     assert len(report.computed) == 3  # the other sequences still run
 
 
+@pytest.mark.slow
 def test_tampered_derived_path_is_refused(rasterised):
     store = rasterised
     derived = store.table("derived")

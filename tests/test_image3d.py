@@ -97,6 +97,7 @@ def jacobian_px_to_mm(points_px, vertices, faces):
     return edges_mm @ np.linalg.inv(edges_px)
 
 
+@pytest.mark.slow
 def test_bilinear_sampling_between_pixels_is_within_bound():
     # Documented bound (schemas/image3d.md): at a vertex whose four
     # neighbouring pixel centres lie in its own faces, the bilinear sample

@@ -87,6 +87,7 @@ def assert_round_trip(raw: Path, store: Store, with_groundtruth: bool = False) -
     return checked
 
 
+@pytest.mark.slow
 def test_tiny_corpus_round_trips_exactly(tiny_corpus, tmp_path):
     report = ingest(tiny_corpus, tmp_path / "store", with_groundtruth=True, workers=2,
                     progress=False)
@@ -103,6 +104,7 @@ def test_tiny_corpus_round_trips_exactly(tiny_corpus, tmp_path):
     assert subjects.at["Eva", "sex"] == "F" and subjects.at["Eva", "facs_expert"] == False  # noqa: E712
 
 
+@pytest.mark.slow
 def test_reduced_small_corpus_round_trips_exactly(tiny_corpus_factory, tmp_path):
     raw = tiny_corpus_factory(preset="small", subjects=1, sequences=2, n_frames=4)
     report = ingest(raw, tmp_path / "store", workers=1, progress=False)
@@ -117,6 +119,7 @@ def tiny_store(tiny_corpus, tmp_path_factory):
     return Store.open(url)
 
 
+@pytest.mark.slow
 def test_rerun_skips_unchanged_and_commits_nothing(tiny_corpus, tmp_path):
     ingest(tiny_corpus, tmp_path / "store", workers=1, progress=False)
     version = Store.open(tmp_path / "store").catalog_version
