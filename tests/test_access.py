@@ -137,7 +137,6 @@ def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-@pytest.mark.slow
 def test_current_view_is_what_plain_tools_read_and_heals_after_an_interrupted_publish(
         tiny_corpus, tmp_path):
     import duckdb

@@ -128,6 +128,7 @@ def test_rerun_skips_unchanged_and_commits_nothing(tiny_corpus, tmp_path):
     assert Store.open(tmp_path / "store").catalog_version == version
 
 
+@pytest.mark.slow
 def test_changed_sequence_gets_a_new_raw_version(tiny_corpus, tmp_path):
     raw = tmp_path / "raw"
     shutil.copytree(tiny_corpus, raw)
@@ -266,6 +267,7 @@ def run_cli(*argv) -> tuple[int, str]:
     return code, out.getvalue()
 
 
+@pytest.mark.slow
 def test_cli_ingest_query_sql_info(tiny_corpus, tmp_path):
     store = tmp_path / "store"
     code, out = run_cli("ingest", tiny_corpus, store, "--workers", "1", "--no-progress")
@@ -308,6 +310,7 @@ def test_info_reproduces_table1_on_paper_preset(tmp_path):
     assert f"{'':>4s}  {'(all AUs)':24s} {1184:>5d}" in out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch_size", [3, 6])
 def test_batches_that_divide_the_corpus_exactly(tiny_corpus, tmp_path, batch_size):
     # the last batch then commits everything and the final commit is empty
@@ -340,6 +343,7 @@ def _experts(url) -> int:
     return len(out.strip().splitlines()) - 1  # minus the header
 
 
+@pytest.mark.slow
 def test_second_ingest_keeps_other_subjects_metadata(tiny_corpus, tmp_path):
     """Issue 26: ingesting a RAW of other subjects set the first RAW's
     subjects' facs_expert, sex and age to null (``query --expert``: 6 -> 0)."""

@@ -127,6 +127,7 @@ def test_store_subset_reopens_with_exactly_the_selection_and_identical_arrays(pa
     assert not _no_partials(out)
 
 
+@pytest.mark.slow
 def test_a_transform_on_a_raw_subset_reproduces_the_parent(parent, tmp_path):
     out = tmp_path / "raw25"
     materialise(parent["url"], where="25", stage="raw", out=out, progress=False)
@@ -185,6 +186,7 @@ def test_meshes_subset_computed_with_its_template_and_lineage_reaches_the_parent
     assert chain[1]["store"] == sub.url and chain[2]["store"] == os.path.abspath(parent["url"])
 
 
+@pytest.mark.slow
 def test_meshes_stage_takes_procrustes_outputs_and_their_mean_when_present(parent, tmp_path):
     url = tmp_path / "store"
     shutil.copytree(parent["url"], url)
@@ -261,6 +263,7 @@ def subset(request, full_parent, tmp_path_factory):
     return {"out": out, "stage": stage, "held": held, "parent": full_parent}
 
 
+@pytest.mark.slow
 def test_every_subset_lists_exactly_its_stages_with_the_parents_values(subset):
     import d3dfacs
     import xarray as xr
@@ -370,6 +373,7 @@ def test_npz_files_hold_the_store_arrays(parent, tmp_path):
     assert report.files == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["obj", "ply"])
 def test_mesh_files_load_in_trimesh_with_the_registered_vertices(parent, tmp_path, fmt):
     import trimesh
@@ -520,6 +524,7 @@ def _can_reset_peak_rss() -> bool:
         return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not _can_reset_peak_rss(), reason="needs Linux /proc/self/clear_refs")
 def test_memory_stays_bounded_for_a_subset_larger_than_the_cap(tmp_path):
     cap_mb = 48

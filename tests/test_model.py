@@ -242,6 +242,7 @@ def test_store_errors(model, tmp_path):
     assert load_model(root).name == "planted"  # the only complete model
 
 
+@pytest.mark.slow
 def test_provenance_fingerprint_tracks_the_data(model, corpus):
     prov = model.provenance
     assert set(prov) >= {"fingerprint", "params", "code_version"}

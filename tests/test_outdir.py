@@ -186,6 +186,7 @@ def test_a_splits_write_failing_after_its_first_file_publishes_nothing(store, tm
     assert len(calls) == 2 and digests(out) == before and not leftovers(out)
 
 
+@pytest.mark.slow
 def test_baseline_files_are_refused_then_replaced_all_or_nothing(store, tmp_path, capsys,
                                                                  monkeypatch):
     import matplotlib.figure

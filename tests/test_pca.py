@@ -27,6 +27,7 @@ def data():
     return x, dense_pca(x, n_components=RANK)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["gram", "randomized", "incremental"])
 def test_streaming_matches_dense_svd(data, method):
     x, reference = data
@@ -46,6 +47,7 @@ def test_streaming_matches_dense_svd(data, method):
     np.testing.assert_allclose(gram, np.eye(RANK), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_zarr_source_and_callable_agree(data, tmp_path):
     x, _ = data
     store = zarr.open_array(tmp_path / "rows.zarr", mode="w", shape=x.shape,
@@ -70,6 +72,7 @@ def test_blocks_of_meshes_are_flattened():
     np.testing.assert_allclose(shaped.components, flat.components, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_variance_kept_picks_fewest_components(data):
     x, _ = data
     full = dense_pca(x)
@@ -111,6 +114,7 @@ def _peak_bytes(method, n_rows, d=1500, block=100):
     return peak
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["randomized", "incremental"])
 def test_memory_does_not_grow_with_rows(method):
     small = _peak_bytes(method, 400)

@@ -108,6 +108,7 @@ def test_unknown_or_miscased_subjects_are_one_line_errors(store):
     assert len(store.sequences(subject="Cy")) == 2
 
 
+@pytest.mark.slow
 def test_the_cli_answers_with_the_letters_and_refuses_unknown_subjects(store):
     run = lambda *a: subprocess.run([sys.executable, "-m", "d3dfacs", *a],
                                     capture_output=True, text=True)

@@ -48,6 +48,7 @@ def test_jittered_mesh_is_watertight():
     assert covered.sum() == 41 * 51
 
 
+@pytest.mark.slow
 def test_affine_attribute_is_exact_at_pixel_centres():
     points, faces = grid_mesh(6, 7, (0.3, 40.7), (-3.2, 30.9), jitter=0.4, seed=1)
     A = np.array([[0.7, -1.3], [2.1, 0.4], [-0.2, 0.9]])

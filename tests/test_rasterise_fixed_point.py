@@ -85,6 +85,7 @@ def seamed_folded_mesh(seed=3, n_rows=9, n_cols=11):
             np.concatenate([faces_vt, extra_vt]))
 
 
+@pytest.mark.slow
 def test_codes_match_a_brute_force_rasteriser_within_the_bound():
     shape = (40, 52)
     vertices, uvs, faces_v, faces_vt = seamed_folded_mesh()

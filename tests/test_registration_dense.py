@@ -29,6 +29,7 @@ def _masks(seq):
     return np.repeat(seq.mask[None], len(seq.frames), axis=0)
 
 
+@pytest.mark.slow
 def test_beats_aam_tps_over_the_face_without_folds(seq):
     annotated = {i: seq.landmarks[i] for i in ANNOTATED}
     dense = track_aam_dense(seq.frames, 0, annotated, masks=_masks(seq))
@@ -47,6 +48,7 @@ def test_beats_aam_tps_over_the_face_without_folds(seq):
     assert lm < 0.5
 
 
+@pytest.mark.slow
 def test_occluded_disc_does_not_pull_the_warp(seq):
     """A disc of the last frame is replaced by noise and marked uncovered:
     the warp elsewhere stays as good as without it (coverage + FB check)."""

@@ -42,6 +42,7 @@ def test_affine_point_sets_reproduce_the_affine_map():
     assert np.abs(warp - (pix @ matrix.T + offset)).max() < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape,n_points", [((128, 160), 47), ((256, 320), 200)])
 def test_grid_error_within_documented_bound(shape, n_points):
     rng = np.random.default_rng(2)

@@ -79,6 +79,7 @@ def test_aam_flow_improves_on_aam_tps_over_the_face(results, seq, regions):
     assert flow < tps
 
 
+@pytest.mark.slow
 def test_lk_drifts_and_aam_does_not(results, seq):
     lk = np.linalg.norm(results["lk"].landmarks - seq.landmarks, axis=-1).mean(axis=1)
     assert lk[-1] > lk[2]
@@ -90,6 +91,7 @@ def test_lk_drifts_and_aam_does_not(results, seq):
     assert aam.converged.all() and not aam.reinitialised.any()
 
 
+@pytest.mark.slow
 def test_tracker_reinitialises_after_a_garbage_frame(seq):
     frames = seq.frames.copy()
     frames[4] = np.random.default_rng(9).integers(0, 256, frames[4].shape, dtype=np.uint8)
@@ -174,6 +176,7 @@ def _lk_dense_error_mm(frames, canon):
     return float(np.nanmean(np.concatenate([e.ravel() for e in errors])))
 
 
+@pytest.mark.slow
 def test_holes_no_longer_drive_lk_drift():
     # The same sequence scanned with 5 holes per frame and with none: LK tracks
     # covered skin only, so its dense error differs by less than 30%.

@@ -91,6 +91,7 @@ def tiny_broken(tiny_corpus, tmp_path):
     return store
 
 
+@pytest.mark.slow
 def test_missing_annotations_skip_aam_and_divergence_is_flagged(tiny_broken):
     report = run(tiny_broken, "aam_tps", executor="serial", progress=False)
     assert list(report.failed) == ["Joe/4"]

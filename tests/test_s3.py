@@ -102,6 +102,7 @@ def test_catalogue_identical_to_local(stores):
     assert len(derived) == 4 * 6 + 2  # 6 steps x 4 sequences + 2 aggregates
 
 
+@pytest.mark.slow
 def test_arrays_identical_to_local(stores):
     local, remote = stores
     a, b = _arrays(local), _arrays(remote)
@@ -134,6 +135,7 @@ def test_splits_identical_to_local(stores, tmp_path):
             assert pq.read_table(tmp_path / "a" / name).equals(pq.read_table(tmp_path / "b" / name)), name
 
 
+@pytest.mark.slow
 def test_materialise_from_s3(stores, tmp_path):
     local, remote = stores
     for store, out in ((local, tmp_path / "a.store"), (remote, tmp_path / "b.store")):
@@ -145,6 +147,7 @@ def test_materialise_from_s3(stores, tmp_path):
         np.testing.assert_array_equal(a[path][...], b[path][...], err_msg=path)
 
 
+@pytest.mark.slow
 def test_evaluate_on_s3_equals_local(stores, s3, tmp_path):
     from d3dfacs.evaluation import evaluate
     local, remote = stores
@@ -157,6 +160,7 @@ def test_evaluate_on_s3_equals_local(stores, s3, tmp_path):
         assert a.num_rows and a.equals(pq.read_table(tmp_path / "b" / f"{name}.parquet")), name
 
 
+@pytest.mark.slow
 def test_cli_commands_take_s3_urls(stores, s3, capsys, tmp_path):
     local, remote = stores
     commands = (["status", "--all"], ["query", "12"], ["sql", "SELECT count(*) AS n FROM frames"],

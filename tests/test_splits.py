@@ -184,6 +184,7 @@ def test_greedy_balances_better_than_round_robin(tmp_path, seed):
         assert result.au_counts.loc[fold, "au_12"] == counts.loc[members, "au_12"].sum()
 
 
+@pytest.mark.slow
 def test_holdout_fraction_and_seed(ten):
     total = len(make_splits(ten, "holdout:0.3", min_count=3).labels)
     tests = set()

@@ -63,6 +63,7 @@ def test_hf_dataset_has_every_row_and_label_of_the_fold(vector_splits):
     assert list(hf["sequence_id"]) == list(ds.rows["sequence_id"])
 
 
+@pytest.mark.slow
 def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, tmp_path,
                                                                  monkeypatch):
     from d3dfacs.ingest.ingest_raw import ingest

@@ -185,6 +185,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_concurrent_writers_lose_no_update(tmp_path):
     Store.create(tmp_path / "s")
     writers = [subprocess.Popen([PYTHON, "-c", WRITER, str(tmp_path / "s"), tag])
@@ -210,6 +211,7 @@ READER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_readers_never_see_a_half_commit(tmp_path):
     from d3dfacs.store.schema import conform, empty_table
     store = Store.create(tmp_path / "s")

@@ -118,6 +118,7 @@ def test_texture_maps_are_rgb_and_black_outside_the_face(tiny_corpus):
     assert centre.std(axis=0).min() > 5                # and is textured
 
 
+@pytest.mark.slow
 def test_every_frame_is_its_own_scan(tiny_corpus):
     previous = None
     for obj in _frames(tiny_corpus, "Joe", "26+25"):
@@ -258,6 +259,7 @@ def _digest(root):
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_generation_is_byte_identical(tmp_path):
     options = dict(preset="tiny", seed=3, subjects=["Eva"], sequences=["16+10+25", "1"],
                    n_frames=3, progress=False)
@@ -355,6 +357,7 @@ def test_paper_design_reproduces_table1():
         assert sorted(int(x) for x in folder.split("+")) == list(parse_facs(codes).numbers)
 
 
+@pytest.mark.slow
 def test_every_table1_code_animates_without_folding_the_uv_map():
     from d3dfacs.synth import INTERACTIONS, SUPPORTED_CODES
     from d3dfacs.synth.face import in_domain
@@ -451,6 +454,7 @@ def _render(weights, difficulty, **kwargs):
     return shape, frame
 
 
+@pytest.mark.slow
 def test_closed_lid_hides_the_eyeball_and_open_lips_leave_a_hole():
     for weights, region in (({43: 1.0}, "eye"), ({25: 1.0, 26: 1.0}, "mouth"),
                             ({28: 1.0}, "lip")):

@@ -60,6 +60,7 @@ def test_bad_parameters_fail_before_any_work(store):
     assert len(store.refresh().table("derived")) == 0
 
 
+@pytest.mark.slow
 def test_rasterise_stores_the_3d_image_within_the_encoding_bound(store):
     report = run(store, "rasterise", executor="serial", progress=False)
     sequences = store.table("sequences")
@@ -96,6 +97,7 @@ def test_rasterise_stores_the_3d_image_within_the_encoding_bound(store):
             assert 0.2 < expected.mask.mean() < 0.95
 
 
+@pytest.mark.slow
 def test_rerun_skips_param_change_recomputes_reingest_recomputes_one(store, tiny_corpus, tmp_path):
     first = run(store, "rasterise", executor="serial", progress=False)
     n = len(first.computed)
@@ -147,6 +149,7 @@ def _cli(*args, env=None):
     return [sys.executable, "-m", "d3dfacs.cli", *map(str, args)]
 
 
+@pytest.mark.slow
 def test_a_killed_run_leaves_nothing_half_visible_and_resumes_identically(store, ingested, tmp_path):
     reference = Store.open(shutil.copytree(ingested, tmp_path / "reference"), mode="r+")
     run(reference, "rasterise", executor="serial", progress=False)
@@ -179,6 +182,7 @@ def test_a_killed_run_leaves_nothing_half_visible_and_resumes_identically(store,
     _assert_same_outputs(_outputs(partial.refresh()), expected)
 
 
+@pytest.mark.slow
 def test_executors_give_bit_identical_outputs(store, ingested, tmp_path):
     run(store, "rasterise", executor="serial", progress=False)
     serial = _outputs(store.refresh())
@@ -193,6 +197,7 @@ def test_executors_give_bit_identical_outputs(store, ingested, tmp_path):
                                    .loc[fingerprints.index])
 
 
+@pytest.mark.slow
 def test_status_and_lineage_commands(store, tiny_corpus, capsys):
     run(store, "rasterise", executor="serial", progress=False)
     derived = store.refresh().table("derived")
