@@ -206,7 +206,6 @@ def test_a_view_reads_like_an_array(views_store):
         texture[n]
 
 
-@pytest.mark.slow
 def test_default_layout_stores_no_renderings_and_reads_views(views_store, tmp_path):
     """Without the cache: no renderings stored, the same data read, and
     materialise writes from views what it writes from the cache."""
@@ -257,7 +256,6 @@ def test_default_layout_stores_no_renderings_and_reads_views(views_store, tmp_pa
                                   open_output(store, prefix, "image3d")[2])
 
 
-@pytest.mark.slow
 def test_global_frames_are_composed_on_read_within_the_bound(views_store):
     """register_global's default layout stores one template warp per sequence;
     each frame's global warp, composed on read, equals the composition the
