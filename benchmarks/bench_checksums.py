@@ -62,20 +62,13 @@ def _kind(chunk: Path) -> str:
 
 def detection(flips: int, swaps: int, seed: int) -> None:
     from d3dfacs.store.check import check_store
-    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
-    from d3dfacs.synth import generate_corpus
-    from d3dfacs.transforms import run
+    from d3dfacs.testing import build_corpus, build_store
 
     with tempfile.TemporaryDirectory() as folder:
         raw, url = Path(folder) / "raw", Path(folder) / "store"
-        generate_corpus(raw, preset="tiny", seed=0, progress=False, n_frames=4, subjects=2,
-                        sequences=["12", "26+25"])
-        ingest(raw, url, workers=1, progress=False)
-        writer = Store.open(url, mode="r+")
-        for step, params in MODEL_CHAIN:
-            assert not run(writer, step, params=params, executor="serial",
-                           progress=False).failed, step
+        build_corpus(raw, n_frames=4, subjects=2, sequences=["12", "26+25"])
+        build_store(raw, url, steps=MODEL_CHAIN)
         store = Store.open(url)
         chunks = _chunks(url, store)
         assert check_store(url, deep=True).ok

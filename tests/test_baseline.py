@@ -14,15 +14,11 @@ COMBOS = ["1+2", "4", "12+25", "26"]
 
 
 @pytest.fixture(scope="module")
-def corpus_store(tmp_path_factory):
-    """3 subjects x 4 sequences x 10 frames, synthesised and ingested with ground truth."""
-    from d3dfacs.ingest.ingest_raw import ingest
-    from d3dfacs.synth import generate_corpus
-    root = tmp_path_factory.mktemp("baseline")
-    generate_corpus(root / "raw", preset="small", seed=0, progress=False, sequences=COMBOS,
-                    n_frames=10, n_vertices=1500, resolution=(64, 80))
-    ingest(root / "raw", root / "store", with_groundtruth=True, workers=1, progress=False)
-    return root / "store"
+def corpus_store(store_family):
+    """3 subjects x 4 sequences x 10 frames, synthesised and ingested with
+    ground truth (the session's; do not modify it)."""
+    return store_family.store(dict(preset="small", seed=0, sequences=COMBOS, n_frames=10,
+                                   n_vertices=1500, resolution=(64, 80)), with_groundtruth=True)
 
 
 def test_chance_f1():
@@ -30,6 +26,7 @@ def test_chance_f1():
     assert np.isnan(chance_f1([0.0])[0])
 
 
+@pytest.mark.slow
 def test_baseline_beats_chance_on_synthetic_landmarks(corpus_store, tmp_path):
     result = make_splits(corpus_store, "loso", out=tmp_path, min_count=3, frames="apex:2",
                          features="groundtruth-landmarks@neutral")
@@ -57,6 +54,7 @@ def test_baseline_beats_chance_on_synthetic_landmarks(corpus_store, tmp_path):
     assert (tmp_path / "baseline_f1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_raw_landmarks_are_harder_than_neutral_relative(corpus_store, tmp_path):
     # Without removing head motion and identity, the same learner does worse:
     # the @neutral rule is what makes the features comparable across subjects.
@@ -79,6 +77,7 @@ def test_no_positive_in_a_test_fold_gives_nan_auc():
     assert auc[1] == 1.0 and f1[1] == 1.0
 
 
+@pytest.mark.slow
 def test_baseline_with_an_au_missing_from_one_test_fold(tmp_path):
     from test_splits import build_store
     # AU 4 only in Eva and Joe: Gwenda's fold has no positive of it.
@@ -96,12 +95,14 @@ def test_baseline_with_an_au_missing_from_one_test_fold(tmp_path):
     assert row["n_folds"] == 2 and np.isfinite(row["auc"])
 
 
+@pytest.mark.slow
 def test_baseline_needs_features(corpus_store, tmp_path):
     make_splits(corpus_store, "loso", out=tmp_path, min_count=3)
     with pytest.raises(ParameterError, match="no features"):
         run_baseline(tmp_path)
 
 
+@pytest.mark.slow
 def test_commands(corpus_store, tmp_path, capsys):
     out = tmp_path / "k3"
     assert main(["splits", str(corpus_store), "--protocol", "kfold:3", "--frames", "peak",
@@ -118,6 +119,7 @@ def test_commands(corpus_store, tmp_path, capsys):
     assert "K=4 is more than the 3 subjects" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_texture_references_on_the_ingested_corpus(corpus_store, tmp_path):
     from d3dfacs.splits import iter_batches, load_labelled
     from d3dfacs.store import Store
@@ -144,22 +146,14 @@ MODEL_STEPS = ("rasterise", "aam_dense", "register_global", "sample_meshes", "pr
 
 
 @pytest.fixture(scope="module")
-def model_store(tmp_path_factory):
+def model_store(store_family):
     """3 subjects x 4 sequences x 10 frames through the pipeline up to the model."""
-    from d3dfacs.ingest.ingest_raw import ingest
     from d3dfacs.store import Store
-    from d3dfacs.synth import generate_corpus
-    from d3dfacs.transforms import run
-    root = tmp_path_factory.mktemp("baseline_model")
-    generate_corpus(root / "raw", progress=False, workers=2, **MODEL_CORPUS)
-    ingest(root / "raw", root / "store", with_groundtruth=True, workers=2, progress=False)
-    store = Store.open(root / "store", mode="r+")
-    for step in MODEL_STEPS:
-        report = run(store, step, workers=2, progress=False)
-        assert not report.failed, (step, report.failed)
-    return Store.open(root / "store")
+    return Store.open(store_family.store(MODEL_CORPUS, MODEL_STEPS, with_groundtruth=True,
+                                         workers=2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["loso", "kfold:3"])
 def test_baseline_on_model_parameters_beats_chance(model_store, tmp_path, protocol):
     # The issue's baseline: the dynamic model's b_X parameters, as each

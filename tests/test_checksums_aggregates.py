@@ -17,25 +17,15 @@ import zarr
 
 from d3dfacs.store.check import check_store
 from d3dfacs.errors import StoreError
-from d3dfacs.ingest import ingest
 from d3dfacs.store import Store
-from d3dfacs.transforms import run
 from d3dfacs.transforms.build_model import open_model
-
-CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])
-#: The cheapest chain to a model: LK's registration only.
-CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
-         ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
-         ("build_model", {"method": "lk"})]
 
 
 @pytest.fixture(scope="module")
-def reference(tiny_corpus_factory, tmp_path_factory):
-    url = tmp_path_factory.mktemp("aggregates") / "store"
-    ingest(tiny_corpus_factory(**CORPUS), url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    for step, params in CHAIN:
-        assert not run(store, step, params=params, executor="serial", progress=False).failed
+def reference(lk_model_store):
+    """The session's 2 x 2 x 4-frame store through d3dfacs.testing.LK_MODEL_CHAIN
+    (the cheapest chain to a model: LK's registration only)."""
+    url = lk_model_store
     assert check_store(url, deep=True).ok
     return url
 
@@ -58,6 +48,7 @@ def _chunk_files(path, prefix: str) -> list:
     return [base / key for key in objects if not key.endswith("zarr.json")]
 
 
+@pytest.mark.slow
 def test_model_and_procrustes_arrays_end_with_crc32c(reference):
     for step in ("procrustes_lk", "model_default"):
         base = reference / "zarr" / _aggregate(reference, step)
@@ -71,6 +62,7 @@ def test_model_and_procrustes_arrays_end_with_crc32c(reference):
             base.relative_to(reference / "zarr")))) == sorted(recorded)
 
 
+@pytest.mark.slow
 def test_every_bit_flip_in_model_and_procrustes_chunks_is_detected(store_copy):
     """Main: 0 of these flips detected, most read back silently wrong."""
     rng = random.Random(26)
@@ -105,6 +97,7 @@ def test_every_bit_flip_in_model_and_procrustes_chunks_is_detected(store_copy):
     assert check_store(store_copy, deep=True).ok
 
 
+@pytest.mark.slow
 def test_arrays_of_an_older_store_without_crc32c_are_decoded(store_copy):
     """An array written before its transform used crc32c (what procrustes and
     build_model wrote before issue 26): its chunks' last 4 bytes were recorded

@@ -19,12 +19,13 @@ import pytest
 
 from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
-from d3dfacs.transforms import run
+from d3dfacs.testing import REFERENCE_CORPUS
 from d3dfacs.transforms.provenance import status
 
 from s3_server import DUMMY_ENV
 
-CORPUS = dict(n_frames=4, subjects=2, sequences=["12", "26+25"])  # as test_s3
+#: 2 subjects x ("12", "26+25") x 4 frames (as test_s3): the session's reference_store.
+CORPUS = REFERENCE_CORPUS
 #: Seconds each task sleeps on the workers, so a run lasts long enough to
 #: kill a worker half-way (``D3DFACS_TASK_DELAY_S``, read by the runner).
 TASK_DELAY_S = 3.0
@@ -99,13 +100,9 @@ def corpus(tiny_corpus_factory):
 
 
 @pytest.fixture(scope="module")
-def serial_store(corpus, tmp_path_factory):
-    """The reference: a local store, rasterised in this process."""
-    url = tmp_path_factory.mktemp("serial") / "store"
-    ingest(corpus, url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    assert not run(store, "rasterise", executor="serial", progress=False).failed
-    return Store.open(url)
+def serial_store(reference_store):
+    """The reference: the session's local store of the corpus, rasterised in process."""
+    return Store.open(reference_store)
 
 
 @pytest.fixture()
@@ -151,6 +148,7 @@ def _rasterise_prefixes_on_storage(store: Store) -> set[str]:
     return {p for p in store._array_prefixes() if p.split("/")[3] == "rasterise"}
 
 
+@pytest.mark.slow
 def test_cluster_run_on_s3_is_bit_identical_to_serial(corpus, s3, serial_store, cluster):
     url, options = _s3_store(corpus, s3)
     result = subprocess.run(_run_command(url, s3, cluster), capture_output=True, text=True,
@@ -163,6 +161,7 @@ def test_cluster_run_on_s3_is_bit_identical_to_serial(corpus, s3, serial_store, 
         store.table("derived")["array_path"])
 
 
+@pytest.mark.slow
 def test_killed_worker_mid_run_loses_and_duplicates_nothing(corpus, s3, serial_store, cluster):
     url, options = _s3_store(corpus, s3)
     watcher = Store.open(url, storage_options=options)

@@ -202,6 +202,7 @@ def check_obj_against_oracle(mesh, data: bytes) -> None:
     assert mesh.faces_v.size == 0 or 0 <= mesh.faces_v.min() <= mesh.faces_v.max() < len(mesh.vertices)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(mutated(VALID["obj"]))
 def test_fuzz_read_obj(data):
@@ -324,6 +325,7 @@ def _expected_by_bytes(names: list[bytes]) -> tuple[dict, set]:
     return found, rejected
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.lists(st.one_of(FRAME_NAMES, NAME_BYTES), min_size=1, max_size=6, unique=True))
 def test_fuzz_file_names(names):
@@ -361,6 +363,7 @@ def _read_sheet_bytes(data: bytes):
             assert parse_facs(combo).canonical == combo
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.one_of(mutated(VALID["sheet"]), st.text(max_size=200).map(str.encode)))
 def test_fuzz_read_coding_sheet(data):

@@ -87,6 +87,7 @@ def assert_round_trip(raw: Path, store: Store, with_groundtruth: bool = False) -
     return checked
 
 
+@pytest.mark.slow
 def test_tiny_corpus_round_trips_exactly(tiny_corpus, tmp_path):
     report = ingest(tiny_corpus, tmp_path / "store", with_groundtruth=True, workers=2,
                     progress=False)
@@ -103,6 +104,7 @@ def test_tiny_corpus_round_trips_exactly(tiny_corpus, tmp_path):
     assert subjects.at["Eva", "sex"] == "F" and subjects.at["Eva", "facs_expert"] == False  # noqa: E712
 
 
+@pytest.mark.slow
 def test_reduced_small_corpus_round_trips_exactly(tiny_corpus_factory, tmp_path):
     raw = tiny_corpus_factory(preset="small", subjects=1, sequences=2, n_frames=4)
     report = ingest(raw, tmp_path / "store", workers=1, progress=False)
@@ -117,6 +119,7 @@ def tiny_store(tiny_corpus, tmp_path_factory):
     return Store.open(url)
 
 
+@pytest.mark.slow
 def test_rerun_skips_unchanged_and_commits_nothing(tiny_corpus, tmp_path):
     ingest(tiny_corpus, tmp_path / "store", workers=1, progress=False)
     version = Store.open(tmp_path / "store").catalog_version
@@ -125,6 +128,7 @@ def test_rerun_skips_unchanged_and_commits_nothing(tiny_corpus, tmp_path):
     assert Store.open(tmp_path / "store").catalog_version == version
 
 
+@pytest.mark.slow
 def test_changed_sequence_gets_a_new_raw_version(tiny_corpus, tmp_path):
     raw = tmp_path / "raw"
     shutil.copytree(tiny_corpus, raw)
@@ -263,6 +267,7 @@ def run_cli(*argv) -> tuple[int, str]:
     return code, out.getvalue()
 
 
+@pytest.mark.slow
 def test_cli_ingest_query_sql_info(tiny_corpus, tmp_path):
     store = tmp_path / "store"
     code, out = run_cli("ingest", tiny_corpus, store, "--workers", "1", "--no-progress")
@@ -295,9 +300,9 @@ def test_info_reproduces_table1_on_paper_preset(tmp_path):
     assert len(report.ingested) == 519 and not report.quarantined
     code, out = run_cli("info", tmp_path / "store", "--table1-csv", tmp_path / "t1.csv")
     assert code == 0
-    reference = pd.read_csv("/work/shared/reference/d3dfacs_table1_au_frequencies.csv") \
-        if Path("/work/shared/reference/d3dfacs_table1_au_frequencies.csv").exists() else \
-        pd.read_csv(Path(__file__).parents[1] / "catalog" / "table1_au_frequencies.csv")
+    # The paper's Table 1, as the repository carries it (catalog/).
+    reference = pd.read_csv(Path(__file__).resolve().parents[1] / "catalog"
+                            / "table1_au_frequencies.csv")
     assert pd.read_csv(tmp_path / "t1.csv").equals(reference)
     printed = [line.split() for line in out.splitlines() if line[:4].strip().isdigit()]
     assert [(int(p[0]), " ".join(p[1:-1]), int(p[-1])) for p in printed] == list(
@@ -305,6 +310,7 @@ def test_info_reproduces_table1_on_paper_preset(tmp_path):
     assert f"{'':>4s}  {'(all AUs)':24s} {1184:>5d}" in out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch_size", [3, 6])
 def test_batches_that_divide_the_corpus_exactly(tiny_corpus, tmp_path, batch_size):
     # the last batch then commits everything and the final commit is empty
@@ -337,6 +343,7 @@ def _experts(url) -> int:
     return len(out.strip().splitlines()) - 1  # minus the header
 
 
+@pytest.mark.slow
 def test_second_ingest_keeps_other_subjects_metadata(tiny_corpus, tmp_path):
     """Issue 26: ingesting a RAW of other subjects set the first RAW's
     subjects' facs_expert, sex and age to null (``query --expert``: 6 -> 0)."""
