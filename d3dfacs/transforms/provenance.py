@@ -7,7 +7,7 @@ import pandas as pd
 
 
 from ..errors import D3dfacsError, ParameterError
-from ..names import DONE, FAILED, MISSING, STALE
+from ..names import DONE, FAILED, MISSING, STALE, stage_name
 from .base import RAW_STEP, AggregateTransform, fingerprint
 from .plan import current_outputs, input_state
 
@@ -50,7 +50,8 @@ def _check_steps(steps, derived) -> None:
     known = set(available()) | set(derived["step"])
     for name in available():
         known.update(_catalogued_steps(get_transform(name), derived))
-    unknown = [s for s in steps or () if s not in known]
+    # A named output step ("meshes_lk", "model_default") is a step before it is catalogued.
+    unknown = [s for s in steps or () if s not in known and stage_name(s) == s]
     if unknown:
         raise ParameterError(f"step {unknown[0]!r}: no such step in this store; steps: "
                              f"{', '.join(sorted(known))}")
