@@ -428,7 +428,10 @@ def test_cli_evaluate_over_seeds_reports_cis_and_orderings(corpus, seed1_store, 
     assert "no registration" in text and "similarity oracle" in text
     seeds = pd.read_csv(tmp_path / "r" / "table2_seeds.csv")
     assert set(seeds["method"]) >= {"aam_tps", "lk", "identity", "similarity_oracle"}
-    assert (seeds["n_seeds"] == 2).all()
+    # Every method asked for, and the two reference rows, over both seeds
+    # (methods not asked for are listed with no seeds).
+    asked = seeds[seeds["method"].isin(["aam_tps", "lk", "identity", "similarity_oracle"])]
+    assert (asked["n_seeds"] == 2).all() and (seeds.drop(asked.index)["n_seeds"] == 0).all()
     single = [pd.read_csv(tmp_path / "r" / f"seed_{k}" / "table2.csv").set_index("combo")
               for k in (0, 1)]
     # The same combos under both seeds, but other faces and motions: other errors.

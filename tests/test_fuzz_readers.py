@@ -286,8 +286,9 @@ def test_fuzz_read_pts(data):
     points = parses_or_raises_own_error(read_pts, data, source="fuzz.pts", expected_points=5)
     if points is None:
         return
-    np.testing.assert_allclose(np.asarray(points, dtype=np.float64), _pts_plainly(data),
-                               rtol=1e-6)
+    # The file is IBUG 1-based; read_pts returns 0-based pixels.
+    np.testing.assert_allclose(np.asarray(points, dtype=np.float64), _pts_plainly(data) - 1,
+                               rtol=1e-6, atol=1e-9)
 
 
 NAME_BYTES = st.binary(min_size=1, max_size=40).filter(lambda b: b"/" not in b and b"\x00" not in b
