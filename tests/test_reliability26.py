@@ -130,16 +130,10 @@ def test_reingest_after_damage_rewrites_the_sequence(store_copy, tiny_corpus, da
 # -- item 6: sequence_id must be subject/folder ----------------------------------------
 
 @pytest.fixture(scope="module")
-def modelled(tiny_corpus_factory, tmp_path_factory):
-    """A store taken through the cheapest chain to a model ("default")."""
-    from test_checksums_aggregates import CHAIN, CORPUS
-    from d3dfacs.transforms import run
-    url = tmp_path_factory.mktemp("rel26_model") / "store"
-    ingest(tiny_corpus_factory(**CORPUS), url, workers=1, progress=False)
-    store = Store.open(url, mode="r+")
-    for step, params in CHAIN:
-        assert not run(store, step, params=params, executor="serial", progress=False).failed
-    return url
+def modelled(lk_model_store):
+    """The session's store taken through the cheapest chain to a model
+    (``d3dfacs.testing.LK_MODEL_CHAIN``); tests copy it before changing it."""
+    return lk_model_store
 
 
 def test_tampered_sequence_id_is_flagged_by_check_and_refused_by_resynthesise(modelled, tmp_path):

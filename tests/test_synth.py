@@ -138,7 +138,7 @@ def test_annotations_are_three_noisy_frames(tiny_corpus):
     assert [p.stem for p in pts] == [objs[0].stem, objs[5].stem, objs[-1].stem]
     lines = pts[0].read_text().splitlines()
     assert lines[:3] == ["version: 1", "n_points: 47", "{"] and lines[-1] == "}"
-    annotated = np.loadtxt(lines[3:-1])
+    annotated = np.loadtxt(lines[3:-1]) - 1  # IBUG 1-based file, 0-based truth
     truth = _gt(tiny_corpus, objs[0])["landmarks_px"]
     error = np.linalg.norm(annotated - truth, axis=1)
     # ~1 px at 1280 columns, scaled to 160 columns

@@ -14,7 +14,7 @@ from d3dfacs.cli import main
 from d3dfacs.errors import ParameterError
 from d3dfacs.geometry.image3d import image3d_error_bound_mm, mesh_to_image3d
 from d3dfacs.ingest.ingest_raw import ingest
-from d3dfacs.geometry.raster import fixed_point_int16
+from d3dfacs.geometry.raster import FIXED_POINT_MISSING_CODE, fixed_point_int16
 from d3dfacs.store import Store
 from d3dfacs.transforms import get_transform, run
 from d3dfacs.transforms.provenance import lineage, status
@@ -87,8 +87,9 @@ def test_rasterise_stores_the_3d_image_within_the_encoding_bound(store):
             assert error.max() <= bound
             # The stored codes are the float path's, bit for bit (the
             # transform encodes inside its kernel; issue 15).
-            np.testing.assert_array_equal(image3d.array[index],
-                                          fixed_point_int16(expected.xyz_mm, 0.0, 1 / 0.01))
+            codes = fixed_point_int16(expected.xyz_mm, 0.0, 1 / 0.01)
+            codes[~expected.mask] = FIXED_POINT_MISSING_CODE  # uncovered: the CF _FillValue
+            np.testing.assert_array_equal(image3d.array[index], codes)
             counts = [store.open_array(f"{prefix}/{name}")[index] for name in
                       ("degenerate_faces", "flipped_faces", "coverage")]
             assert counts == [expected.n_degenerate_faces, expected.n_flipped_faces,
