@@ -286,7 +286,7 @@ def evaluated_error(store, sequence_id: str, stage: str, index: int) -> np.ndarr
 def test_server_offers_procrustes_meshes_and_the_model_texture(server, pipeline_store):
     import json
     from d3dfacs.model.api import open_model
-    from d3dfacs.model.linear import model_texture_image
+    from d3dfacs.model import model_texture_image
     store = pipeline_store
     sequence_id = sorted(store.sequences()["sequence_id"])[0]
     stages = store.sequence(sequence_id).stages

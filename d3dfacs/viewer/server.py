@@ -201,7 +201,7 @@ class ViewerData:
     def model_texture(self, name: str) -> np.ndarray | None:
         """The texture model's mean UV image (rows, cols, 3) uint8, OBJ
         convention (row 0 at t = 1), or None (no UV texture model)."""
-        from ..model.linear import model_texture_image
+        from ..model import model_texture_image
         return model_texture_image(self.model(name))
 
     def model_mesh(self, name: str, query: dict) -> dict:
