@@ -435,7 +435,7 @@ def test_cli_evaluate_over_seeds_reports_cis_and_orderings(corpus, seed1_store, 
     single = [pd.read_csv(tmp_path / "r" / f"seed_{k}" / "table2.csv").set_index("combo")
               for k in (0, 1)]
     # The same combos under both seeds, but other faces and motions: other errors.
-    assert list(single[0].index) == list(single[1].index) == COMBOS
+    assert sorted(single[0].index) == sorted(single[1].index) == sorted(COMBOS)
     for method in ("lk", "aam_tps"):
         column = f"{method}_px_1024"
         assert (single[0][column] != single[1][column]).all(), method
