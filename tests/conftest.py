@@ -89,3 +89,13 @@ def pipeline_store(store_family, pipeline_corpus):
     from d3dfacs import open_store
     url = store_family.store(PIPELINE_CORPUS, PIPELINE_STEPS, with_groundtruth=True, workers=2)
     return open_store(url)
+
+
+@pytest.fixture()
+def store_copy(reference, tmp_path):
+    """A writable copy of the requesting module's ``reference`` store (each
+    module that uses it defines ``reference``)."""
+    import shutil
+    path = tmp_path / "store"
+    shutil.copytree(reference, path)
+    return path

@@ -40,13 +40,6 @@ def reference(corpus, store_family):
 
 
 @pytest.fixture()
-def store_copy(reference, tmp_path):
-    path = tmp_path / "store"
-    shutil.copytree(reference, path)
-    return path
-
-
-@pytest.fixture()
 def raw_copy(corpus, tmp_path):
     path = tmp_path / "raw"
     shutil.copytree(corpus, path)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import random
-import shutil
 
 import numpy as np
 import pytest
@@ -28,13 +27,6 @@ def reference(lk_model_store):
     url = lk_model_store
     assert check_store(url, deep=True).ok
     return url
-
-
-@pytest.fixture()
-def store_copy(reference, tmp_path):
-    path = tmp_path / "store"
-    shutil.copytree(reference, path)
-    return path
 
 
 def _aggregate(path, step: str) -> str:

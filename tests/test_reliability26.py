@@ -30,13 +30,6 @@ def reference(tiny_corpus, tmp_path_factory):
     return url
 
 
-@pytest.fixture()
-def store_copy(reference, tmp_path):
-    path = tmp_path / "store"
-    shutil.copytree(reference, path)
-    return path
-
-
 SEQUENCE = "Eva/1"  # of the tiny corpus
 
 
