@@ -267,9 +267,8 @@ def fixed_point_offset_mm(lo_mm: float, hi_mm: float,
     frame) still fits the +-32767 steps. Values wider than the whole range
     fit nowhere; the write then names the first that does not.
     """
-    safe_mm = (_INT16_MAX - 1) * precision_mm
-    if not (np.isfinite(lo_mm) and np.isfinite(hi_mm)) or (-safe_mm <= lo_mm
-                                                           and hi_mm <= safe_mm):
+    if not (np.isfinite(lo_mm) and np.isfinite(hi_mm)) or \
+            fixed_point_fits(np.array([lo_mm, hi_mm]), 0.0, 1.0 / precision_mm):
         return 0.0
     return float(np.round((lo_mm + hi_mm) / 2))
 
