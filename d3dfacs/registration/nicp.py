@@ -44,7 +44,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import scipy.sparse as sp
 import trimesh
-from scipy.sparse.linalg import LinearOperator, cg, splu
+from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from ..errors import ParameterError
@@ -71,8 +71,9 @@ DEFAULT_LANDMARK_WEIGHTS = (5.0, 2.0, 0.5, 0.0)
 # equations positive definite for source vertices in no face and parts with
 # no match at all, while far too small to bias a constrained solution.
 _DAMPING = 1e-6
-# Conjugate-gradient tolerance and budget of the re-solves within a stage.
-_CG_RTOL, _CG_MAXITER = 1e-8, 30
+# Relative residual and most steps of the iterative refinement of the
+# solves within a stage (see _solve).
+_REFINE_RTOL, _REFINE_STEPS = 1e-6, 8
 
 
 class NicpResult(NamedTuple):
@@ -269,8 +270,8 @@ def nicp(source_vertices, source_faces, target_vertices, target_faces,
     Cost: one sparse LU factorisation (SuperLU, symmetric mode) of the
     ``4n x 4n`` normal equations per stage, whose fill grows roughly like
     ``n log n`` for a surface mesh (about 3 s and 20M entries at 18K
-    vertices); each further solve of the stage is a few conjugate-gradient
-    steps preconditioned by that factor, plus a k-d tree query and the
+    vertices); each further solve of the stage is a few steps of
+    iterative refinement with that factor, plus a k-d tree query and the
     deformed normals. ``benchmarks/bench_nicp.py`` measures the total.
     Memory is dominated by the factor (a few hundred MB at 20K vertices).
 
@@ -363,21 +364,26 @@ def _solve(lhs: sp.csc_matrix, rhs: np.ndarray, x0: np.ndarray, factor):
     """Solve ``lhs X = rhs`` for the 3 columns; returns ``(X, factor)``.
 
     Within a stage only the match weights change between solves, so the
-    stage's first factorisation preconditions conjugate gradients from the
-    previous ``X`` for the next ones (a few iterations each, where a new
-    factorisation costs seconds at 20K vertices); a fresh factor is made
-    when that does not converge.
+    stage's factorisation of an earlier ``lhs`` is reused by iterative
+    refinement from the previous ``X`` (each step one 3-column triangular
+    solve, where a new factorisation costs seconds at 20K vertices); a
+    fresh factor is made when refinement stalls, so every solve reaches
+    the same relative residual.
     """
     if factor is not None:
-        pre = LinearOperator(lhs.shape, matvec=factor.solve, dtype=np.float64)
-        out = np.empty_like(x0)
-        for c in range(rhs.shape[1]):
-            out[:, c], info = cg(lhs, rhs[:, c], x0=x0[:, c], rtol=_CG_RTOL, atol=0.0,
-                                 maxiter=_CG_MAXITER, M=pre)
-            if info != 0:
+        X = x0
+        scale = np.linalg.norm(rhs)
+        residual = rhs - lhs @ X
+        for _ in range(_REFINE_STEPS):
+            size = np.linalg.norm(residual)
+            if size <= _REFINE_RTOL * scale:
+                return X, factor
+            X = X + factor.solve(residual)
+            residual = rhs - lhs @ X
+            if np.linalg.norm(residual) > 0.7 * size:    # stalled: the weights moved a lot
                 break
-        else:
-            return out, factor
+        if np.linalg.norm(residual) <= _REFINE_RTOL * scale:
+            return X, factor
     factor = _factorise(lhs)
     return factor.solve(rhs), factor
 
