@@ -88,12 +88,13 @@ def main(argv=None) -> dict:
     tgt_faces = drop_disc(v, f, (20, -10), 18)
     referenced = np.isin(np.arange(len(v)), src_faces)
 
-    start = time.perf_counter()
+    # Wall and CPU seconds: on a shared machine the CPU time is the steadier.
+    start, cpu = time.perf_counter(), time.process_time()
     rigid = icp_point_to_plane(v, src_faces, truth, tgt_faces)
-    icp_s = time.perf_counter() - start
-    start = time.perf_counter()
+    icp_s, icp_cpu = time.perf_counter() - start, time.process_time() - cpu
+    start, cpu = time.perf_counter(), time.process_time()
     result = nicp(v, src_faces, truth, tgt_faces)
-    nicp_s = time.perf_counter() - start
+    nicp_s, nicp_cpu = time.perf_counter() - start, time.process_time() - cpu
 
     valid = result.valid
     icp_err = errors_mm(rigid.apply(v), truth, valid)
@@ -105,11 +106,13 @@ def main(argv=None) -> dict:
         "n_target_faces": int(len(tgt_faces)), "spacing_mm": args.spacing,
         "valid_fraction": float(valid.mean()),
         "referenced_fraction": float(referenced.mean()),
-        "nicp": {"seconds": nicp_s, "solves": int(result.n_iterations),
+        "nicp": {"seconds": nicp_s, "cpu_seconds": nicp_cpu, "solves": int(result.n_iterations),
                  "residual_mm": result.residual_mm, **nicp_err},
-        "icp_baseline": {"seconds": icp_s, "iterations": int(rigid.n_iterations), **icp_err},
+        "icp_baseline": {"seconds": icp_s, "cpu_seconds": icp_cpu,
+                         "iterations": int(rigid.n_iterations),
+                         "converged": bool(rigid.converged), **icp_err},
         "no_registration": none_err,
-        "ratio_nicp_to_icp": {"seconds": nicp_s / icp_s,
+        "ratio_nicp_to_icp": {"seconds": nicp_s / icp_s, "cpu_seconds": nicp_cpu / icp_cpu,
                               "mean_error": nicp_err["mean_mm"] / icp_err["mean_mm"]},
         "machine": platform.processor() or platform.machine(),
         "python": platform.python_version(),
