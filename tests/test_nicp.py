@@ -69,7 +69,7 @@ def landmark_ids(v: np.ndarray) -> list[int]:
     return [int(np.argmin(np.hypot(v[:, 0] - x, v[:, 1] - y))) for x, y in spots]
 
 
-def check_recovery(result, v, f, truth, unit: float = 1.0, to_mm=lambda p: p):
+def check_recovery(result, v, f, truth, to_mm=lambda p: p):
     """The bounds of the module docstring, on the valid vertices."""
     deformed = to_mm(result.vertices)
     error = deformed - truth
