@@ -44,9 +44,11 @@ def _subject_pairs(store, method):
     raise AssertionError("no subject with two sequences")
 
 
-def test_dense_step3_meets_1mm_within_subject_and_beats_the_tps(pipeline_store):
-    """Scored against the canonical surface: the refined template warp (the
-    stored default) vs the 47-landmark TPS alone, on the same sequence pair."""
+def test_default_step3_meets_half_a_mm_within_subject_and_beats_the_tps(pipeline_store):
+    """Scored against the canonical surface: the stored default template warp
+    (refine=rigid3d: the rigid 3D motion between the two sessions' surfaces)
+    vs the 47-landmark TPS alone, on the same sequence pair. 0.5 mm is issue
+    22's within-subject target; the TPS is what the paper's Step 3 does."""
     store = pipeline_store
     template, other, outputs = _subject_pairs(store, "aam_dense")
     glob = step_outputs(store, "global_aam_dense")
@@ -61,8 +63,8 @@ def test_dense_step3_meets_1mm_within_subject_and_beats_the_tps(pipeline_store):
           for s, i in ((template.sequence_id, nt), (other.sequence_id, no))}
     tps = register_to_template(lm[other.sequence_id], lm[template.sequence_id], shape)
     err = {name: np.nanmean(dense_error_map(ref_mm, ref_mask, frame_mm, frame_mask, w))
-           for name, w in (("dense", refined), ("tps", tps))}
-    assert err["dense"] <= 1.0 and err["dense"] < 0.8 * err["tps"], err
+           for name, w in (("default", refined), ("tps", tps))}
+    assert err["default"] <= 0.5 and err["default"] < 0.8 * err["tps"], err
 
 
 def test_groundtruth_steps_scores_every_step(pipeline_store):

@@ -16,19 +16,21 @@ from scipy.spatial.transform import Rotation
 from d3dfacs.errors import ParameterError
 from d3dfacs.geometry.image3d import mesh_to_image3d
 from d3dfacs.geometry.raster import rasterise_interpolate, uv_to_px
-from d3dfacs.registration.surface_map import closest_pixels, lift_points, rigid_warp
+from d3dfacs.registration.surface_map import (closest_pixels, lift_points, nonrigid_warp,
+                                               rigid_warp, surface_rigid)
 from d3dfacs.registration.tps import dense_tps_warp
+from d3dfacs.transforms.register_global import ACROSS_NICP
 
 SHAPE = (160, 200)
 
 
-def _surface(n=70):
+def _surface(n=70, width=75.0, nose=18.0):
     a, h = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
     a, h = a.ravel(), h.ravel()
     theta, phi = a * 1.1, h * 0.9
-    x = 75 * np.sin(theta) * np.cos(phi)
+    x = width * np.sin(theta) * np.cos(phi)
     y = 100 * np.sin(phi)
-    z = 80 * np.cos(theta) * np.cos(phi) + 18 * np.exp(-(a ** 2 + (h + 0.1) ** 2) / 0.02)
+    z = 80 * np.cos(theta) * np.cos(phi) + nose * np.exp(-(a ** 2 + (h + 0.1) ** 2) / 0.02)
     faces = Delaunay(np.column_stack([a, h])).simplices
     return np.column_stack([x, y, z]), np.column_stack([a, h]), faces
 
@@ -38,8 +40,8 @@ def _cylinder_uv(points):
     return np.column_stack([(theta + 1.6) / 3.2, (points[:, 1] + 120) / 240])
 
 
-def _capture(rotation_deg, translation):
-    vertices, params, faces = _surface()
+def _capture(rotation_deg, translation, **person):
+    vertices, params, faces = _surface(**person)
     r = Rotation.from_euler("yxz", rotation_deg, degrees=True).as_matrix()
     posed = vertices @ r.T + translation
     uvs = _cylinder_uv(posed)
@@ -98,3 +100,50 @@ def test_closest_pixels_is_subpixel_and_rejects_far_points():
     assert np.isnan(far).all()
     with pytest.raises(ParameterError, match="points_mm"):
         closest_pixels(np.zeros((3, 2)), img.xyz_mm, img.mask)
+
+
+def _landmarks_px(image, params, where):
+    """Pixels of an image showing the parameter points ``where`` (a planted
+    annotation: the nearest covered pixel in parameter space)."""
+    rows, cols = np.nonzero(image.mask)
+    from scipy.spatial import cKDTree
+    _, k = cKDTree(params[rows, cols]).query(where)
+    return np.column_stack([cols[k], rows[k]]).astype(np.float64)
+
+
+LANDMARK_PARAMS = np.array([[0.0, -0.1], [-0.5, 0.3], [0.5, 0.3], [-0.4, -0.5], [0.4, -0.5],
+                            [0.0, -0.6], [0.0, 0.5], [-0.7, 0.0], [0.7, 0.0]])
+
+
+def test_surface_rigid_recovers_a_planted_head_pose():
+    from d3dfacs.geometry.procrustes import rotation_angle_deg
+    _, tpl, tpl_params, _ = _capture((0, 0, 0), np.zeros(3))
+    _, other, other_params, r = _capture((15, 5, 3), np.array([4.0, -3.0, 2.0]))
+    motion = surface_rigid(tpl.xyz_mm, tpl.mask, _landmarks_px(tpl, tpl_params, LANDMARK_PARAMS),
+                           other.xyz_mm, other.mask,
+                           _landmarks_px(other, other_params, LANDMARK_PARAMS), step_px=3)
+    # truth: other = template @ r.T + t0, so other -> template is r.T, -t0 @ r
+    assert rotation_angle_deg(motion.R @ r)[()] < 0.1
+    assert np.linalg.norm(motion.t + np.array([4.0, -3.0, 2.0]) @ r) < 0.1
+
+
+def test_nonrigid_warp_follows_a_different_face_better_than_the_landmark_tps():
+    # Another person, in another head pose: a wider face and a bigger nose;
+    # the truth is the parameter.
+    _, tpl, tpl_params, _ = _capture((0, 0, 0), np.zeros(3))
+    _, other, other_params, _ = _capture((12, 4, 0), np.array([3.0, 2.0, -2.0]), width=82.0,
+                                         nose=24.0)
+    tpl_lm = _landmarks_px(tpl, tpl_params, LANDMARK_PARAMS)
+    other_lm = _landmarks_px(other, other_params, LANDMARK_PARAMS)
+    tps = dense_tps_warp(tpl_lm, other_lm, SHAPE)
+    warp = nonrigid_warp(tpl.xyz_mm, tpl.mask, tpl_lm, other.xyz_mm, other.mask, other_lm, tps,
+                         step_px=4, **ACROSS_NICP)
+    error, good = _param_error(warp, tpl.mask, other_params, other.mask, tpl_params)
+    tps_error, _ = _param_error(tps, tpl.mask, other_params, other.mask, tpl_params)
+    assert good.mean() > 0.8
+    # NICP slides along a surface where nothing pins it, so it need not find
+    # the planted (proportional) parameter exactly; it must beat the 2D TPS
+    # from the same landmarks (by 10%: the pose here is mild, 12 degrees) and
+    # stay within two grid cells on average.
+    assert error.mean() < 0.9 * tps_error.mean() and error.mean() < 2 * (2 / 69), \
+        (error.mean(), tps_error.mean())

@@ -160,3 +160,106 @@ def rigid_warp(template_image3d: np.ndarray, template_mask: np.ndarray, image3d:
     points = (template_image3d.astype(np.float64) - np.asarray(translation)) @ np.asarray(rotation)
     return correspondence_warp(points, template_mask, image3d, mask, fallback,
                                max_distance_mm=max_distance_mm)
+
+
+def image_mesh(image3d: np.ndarray, mask: np.ndarray, step_px: int):
+    """A triangle mesh of a 3D image's surface, on its pixel lattice.
+
+    Vertices are the covered pixels every ``step_px``; each lattice cell whose
+    four corners are covered gives two triangles.
+
+    Returns
+    -------
+    vertices_mm : (n, 3) float64
+    faces : (f, 3) int64
+    px : (n, 2) int64, the ``(x, y)`` pixel of each vertex
+    """
+    ys, xs = np.arange(0, mask.shape[0], step_px), np.arange(0, mask.shape[1], step_px)
+    keep = mask[np.ix_(ys, xs)]
+    index = np.full(keep.shape, -1, np.int64)
+    index[keep] = np.arange(int(keep.sum()))
+    a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
+    full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    faces = np.concatenate([np.stack([a[full], c[full], b[full]], 1),
+                            np.stack([b[full], c[full], d[full]], 1)])
+    gy, gx = np.nonzero(keep)
+    px = np.stack([xs[gx], ys[gy]], axis=1)
+    return image3d[px[:, 1], px[:, 0]].astype(np.float64), faces, px
+
+
+def _lifted_landmarks(target_image3d, target_mask, target_px, source_image3d, source_mask,
+                      source_px):
+    """Both images' landmarks in 3D, where both images cover them."""
+    target = lift_points(target_image3d, target_mask, target_px)
+    source = lift_points(source_image3d, source_mask, source_px)
+    used = np.all(np.isfinite(target), axis=1) & np.all(np.isfinite(source), axis=1)
+    if used.sum() < 3:
+        raise ParameterError(f"only {int(used.sum())} landmarks lie on both surfaces; "
+                             "a 3D alignment needs 3")
+    return target[used], source[used]
+
+
+def surface_rigid(target_image3d, target_mask, target_px, source_image3d, source_mask,
+                  source_px, *, step_px: int):
+    """The rigid motion (R, t) taking the source surface onto the target's:
+    landmarks lifted to 3D and fitted by Kabsch, then refined by robust
+    point-to-plane ICP between the two surfaces (lattice meshes every
+    ``step_px``; :func:`d3dfacs.registration.rigid.rigid_align`).
+
+    Returns
+    -------
+    RigidResult: ``R (3, 3)``, ``t (3,)`` with ``x_target ~ x_source @ R.T + t``.
+    """
+    from .rigid import rigid_align
+    target_l, source_l = _lifted_landmarks(target_image3d, target_mask, target_px,
+                                           source_image3d, source_mask, source_px)
+    source, source_faces, _ = image_mesh(source_image3d, source_mask, step_px)
+    target, target_faces, _ = image_mesh(target_image3d, target_mask, step_px)
+    return rigid_align(source, source_faces, target, target_faces, source_landmarks=source_l,
+                       target_landmarks=target_l)
+
+
+def nonrigid_warp(template_image3d, template_mask, template_px, image3d, mask, landmarks_px,
+                  fallback, *, step_px: int, max_distance_mm: float = 5.0, **nicp_params):
+    """The UV warp of a non-rigid 3D registration between two people's surfaces.
+
+    The template's surface (a lattice mesh every ``step_px``) is deformed onto
+    the other's by :func:`d3dfacs.registration.nicp.nicp`, with the landmarks
+    lifted to 3D; the deformation is interpolated bilinearly between lattice
+    vertices to every template pixel, and each deformed point is found in the
+    other 3D image (:func:`correspondence_warp`).
+
+    Parameters
+    ----------
+    template_image3d, template_mask : (rows, cols, 3) mm, (rows, cols) bool
+    template_px, landmarks_px : (L, 2) px, the landmarks in each image
+    image3d, mask : the other surface's 3D image and coverage
+    fallback : (rows, cols, 2) warp where no correspondence is found
+    step_px : int, the lattice spacing of the meshes
+    nicp_params : passed on to ``nicp``
+
+    Returns
+    -------
+    (rows, cols, 2) float32 warp: template pixels -> ``(x, y)`` in the other image.
+    """
+    from .nicp import nicp
+    source, source_faces, source_px = image_mesh(template_image3d, template_mask, step_px)
+    target, target_faces, _ = image_mesh(image3d, mask, step_px)
+    target_l, source_l = _lifted_landmarks(image3d, mask, landmarks_px, template_image3d,
+                                           template_mask, template_px)
+    result = nicp(source, source_faces, target, target_faces, source_landmarks=source_l,
+                  target_landmarks=target_l, **nicp_params)
+    lattice = (-(-template_mask.shape[0] // step_px), -(-template_mask.shape[1] // step_px), 3)
+    moved = np.zeros(lattice)
+    known = np.zeros(lattice[:2], bool)
+    ly, lx = source_px[:, 1] // step_px, source_px[:, 0] // step_px
+    moved[ly, lx] = result[0] - source
+    known[ly, lx] = result[1]
+    rows, cols = np.nonzero(template_mask)
+    shift, weight = sample_image3d(moved, known, np.column_stack([cols, rows]) / step_px)
+    points = np.full(template_image3d.shape, np.nan)
+    points[rows, cols] = template_image3d[rows, cols] + shift
+    valid = np.zeros(template_mask.shape, bool)
+    valid[rows, cols] = weight > 0
+    return correspondence_warp(points, valid, image3d, mask, fallback,
+                               max_distance_mm=max_distance_mm)

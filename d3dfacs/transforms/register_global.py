@@ -1,15 +1,27 @@
 """Step 3, ``register_global``: every sequence into one template's UV frame.
 
 One neutral pose is the global template (by default the neutral frame of
-the first sequence of the first subject). Each sequence's neutral frame is
-registered to it by one dense TPS warp from the 47 landmarks, then (with
-``refine="dense"``, the default) refined by the landmark-constrained dense
-flow between the template's and the neutral frame's textures
-(:func:`d3dfacs.registration.dense_flow.refine_warp`: covered pixels only,
-forward-backward rejection, extrapolation beyond the landmarks' hull from
-the flow, fold-free on the template's face). The per-frame warps of a
-Step 2 method are composed with it, giving every frame of every sequence in
-one common UV frame.
+the first sequence of the first subject); each subject's first sequence is
+that subject's own template (:func:`subject_template`). How a sequence's
+neutral frame is put into correspondence with it (``refine``):
+
+- ``rigid3d`` (the default): in 3D. Within a subject the two neutral
+  surfaces are one face in two head poses, so the rigid motion between
+  them (landmarks lifted to 3D through Step 1's image, Kabsch, then robust
+  point-to-plane ICP between the surfaces) gives the warp to the subject's
+  template, whatever the poses (:mod:`d3dfacs.registration.surface_map`).
+  Across subjects the subject template's surface is mapped onto the global
+  template's by optimal-step non-rigid ICP with the lifted landmarks
+  (:func:`d3dfacs.registration.nicp.nicp`). Where a surface has no match
+  (a hole, the edge of the scan) the 47-landmark TPS fills in.
+- ``dense``: in UV, one dense TPS warp from the 47 landmarks refined by the
+  landmark-constrained dense flow between the two neutral textures
+  (:func:`d3dfacs.registration.dense_flow.refine_warp`); across subjects
+  via the subject's template and the landmark TPS between the templates.
+- ``none``: the paper's Step 3, the landmark TPS alone.
+
+The per-frame warps of a Step 2 method are composed with it, giving every
+frame of every sequence in one common UV frame.
 
 What is stored is the registration, not its renderings: the template warp
 (compact, ``template_warp_field``; its ``sources`` attribute names the
@@ -25,6 +37,7 @@ import numpy as np
 from ..errors import ParameterError
 from ..names import DEFAULT_METHOD, DONE, STEP2_METHODS as METHODS, global_step
 from ..registration.dense_flow import refine_warp
+from ..registration.surface_map import nonrigid_warp, rigid_warp, surface_rigid
 from ..registration.track import register_to_template
 from ..registration.warp import compose, compose_planes, count_folds, warp_planes
 from ._register import (CACHE_VIEWS, RASTERISE_STEP, field_outputs, load_sequence,
@@ -61,6 +74,51 @@ def _neutral_landmarks(store, prefix: str) -> np.ndarray:
 def _neutral_image(store, prefix: str):
     index = int(store.open_array(f"{prefix}/neutral_index")[0])
     return open_output(store, prefix, "texture")[index], open_output(store, prefix, "mask")[index]
+
+
+def _neutral_surface(store, prefix: str):
+    """The neutral frame's 3D image (mm, float64), mask and landmarks (px)."""
+    index = int(store.open_array(f"{prefix}/neutral_index")[0])
+    image3d = np.asarray(open_output(store, prefix, "image3d")[index], np.float64)
+    return image3d, np.asarray(open_output(store, prefix, "mask")[index], bool), \
+        _neutral_landmarks(store, prefix)
+
+
+#: Non-rigid ICP across subjects: stiffer than nicp's default and with the
+#: landmarks kept to the last stage. Between two people, the skin far from
+#: the landmarks has little to pin it along the surface, so a soft last stage
+#: lets it slide; the landmarks and a firmer membrane keep it proportional.
+ACROSS_NICP = {"stiffness": (10.0, 5.0, 3.0, 2.0), "landmark_weights": (10.0, 5.0, 5.0, 5.0)}
+
+
+def _rigid3d_template_warp(inputs, params, neutral, image3d, mask, shape):
+    """Step 3 with ``refine="rigid3d"``: correspondence found in 3D.
+
+    Within a subject, the neutral surfaces of two sessions are one face in
+    two head poses: the rigid motion between them (landmark Kabsch) gives
+    the warp to the subject's template, whatever the poses (lifted landmarks,
+    Kabsch, then point-to-plane ICP between the surfaces). Across subjects,
+    the subject template's surface is mapped to the global template's by
+    non-rigid ICP (:func:`d3dfacs.registration.nicp.nicp`) with the lifted
+    landmarks. Where a surface has no match (holes, the edge of a scan) the
+    47-landmark TPS fills in.
+    """
+    store = inputs._store
+    prefixes = inputs.spec.input_prefixes
+    anchor_prefix = prefixes.get("subject_template", prefixes["template"])
+    anchor_image3d, anchor_mask, anchor = _neutral_surface(store, anchor_prefix)
+    step_px = params["nicp_step_px"] or max(2, shape[0] // 64)
+    motion = surface_rigid(anchor_image3d, anchor_mask, anchor, image3d, mask, neutral,
+                           step_px=step_px)
+    to_anchor = rigid_warp(anchor_image3d, anchor_mask, image3d, mask, motion.R, motion.t,
+                           register_to_template(neutral, anchor, shape))
+    if "subject_template" not in prefixes:
+        return to_anchor
+    tpl_image3d, tpl_mask, template = _neutral_surface(store, prefixes["template"])
+    across = nonrigid_warp(tpl_image3d, tpl_mask, template, anchor_image3d, anchor_mask, anchor,
+                           register_to_template(anchor, template, shape), step_px=step_px,
+                           **ACROSS_NICP)
+    return compose(to_anchor, across)
 
 
 def _dense_template_warp(inputs, params, neutral, template, texture, mask, tps_warp):
@@ -104,7 +162,7 @@ class RegisterGlobal(Transform):
     def extra_inputs(self, store, sequence, params, derived):
         extra = template_input(store, params, derived, params["method"])
         own = subject_template(store.table("sequences"), sequence["subject"])
-        if params["refine"] == "dense" and own != params["template"]:
+        if params["refine"] != "none" and own != params["template"]:
             key = (own, params["method"])
             if key not in derived.index or derived.loc[key, "status"] != DONE:
                 raise ParameterError(f"subject template {own!r} has no {params['method']!r} "
@@ -124,9 +182,14 @@ class RegisterGlobal(Transform):
         prefix = inputs.spec.input_prefixes["template"]
         template_index = int(store.open_array(f"{prefix}/neutral_index")[0])
         template_mask = open_output(store, prefix, "mask")[template_index]
-        if params["refine"] == "dense":
+        own = int(inputs.array(method, "neutral_index")[0])
+        if params["refine"] == "rigid3d":
+            template_warp = _rigid3d_template_warp(
+                inputs, params, neutral,
+                np.asarray(inputs.array(RASTERISE_STEP, "image3d")[own], np.float64),
+                np.asarray(inputs.array(RASTERISE_STEP, "mask")[own], bool), shape)
+        elif params["refine"] == "dense":
             # Only the neutral frame's texture and mask: the renderings are views.
-            own = int(inputs.array(method, "neutral_index")[0])
             template_warp = _dense_template_warp(
                 inputs, params, neutral, template, inputs.array(RAW_STEP, "texture")[own],
                 inputs.array(RASTERISE_STEP, "mask")[own], template_warp)
@@ -154,18 +217,24 @@ class RegisterGlobal(Transform):
 
 
 TRANSFORM = RegisterGlobal(
+    # 7: refine=rigid3d, correspondence in 3D (the default).
     # 6: the template warp's leading axis is "template_frame" (1 long), not
     # "frame", so that plain xarray opens a global_ prefix as one Dataset.
-    name="register_global", version="6",
+    name="register_global", version="7",
     description="Warp every frame of every sequence into the template's UV frame.",
     params=(
         Param("method", str, DEFAULT_METHOD, choices=METHODS,
               help="the Step 2 registration to chain"),
         Param("template", str, "", help="template sequence id (default: the first sequence "
                                         "of the first subject)"),
-        Param("refine", str, "dense", choices=("dense", "none"),
-              help="after the 47-landmark TPS: the dense flow between the neutral textures "
-                   "(dense) or nothing (none, the paper's Step 3)"),
+        Param("refine", str, "rigid3d", choices=("rigid3d", "dense", "none"),
+              help="how neutral frames are put into correspondence: in 3D (rigid3d: the rigid "
+                   "motion within a subject, non-rigid ICP across subjects), or in UV by the "
+                   "47-landmark TPS refined by the dense flow between the neutral textures "
+                   "(dense) or alone (none, the paper's Step 3)"),
+        Param("nicp_step_px", int, 0, minimum=0, maximum=64,
+              help="with refine=rigid3d: lattice spacing (px) of the surface meshes that ICP "
+                   "and non-rigid ICP align (0: rows / 64)"),
         Param("landmark_weight", float, 100.0, minimum=0.0, maximum=1e6,
               help="with refine=dense: weight of each landmark against the flow"),
         CACHE_VIEWS,
