@@ -19,9 +19,14 @@ point on the shared reference face, :mod:`d3dfacs.synth.correspondence`):
   at all (sampled) frames; the template's own sequence is left out.
 - **Step 4** (sampled meshes). Vertex k of the template grid shows the
   template point ``C_T(g_k)``; in frame t the true position of that point
-  is where the frame's raw mesh shows it (its canonical / anatomical
-  coordinates matched by inverse-distance weighting of the 4 nearest raw
-  vertices). The vertex error is the distance of the sampled vertex to it.
+  is where the frame's raw mesh shows it: the point is located on the raw
+  mesh laid out in canonical / anatomical coordinates (the closest point on
+  its triangles, :func:`locate_on_mesh`) and its barycentric weights in that
+  triangle are applied to the triangle's posed corners. This is exact for
+  the piecewise-linear raw surface (an identity registration scores float
+  rounding). (It used to be the inverse-distance weighting of the 4
+  nearest raw vertices: a floor of about 0.5 mm under any registration.)
+  The vertex error is the distance of the sampled vertex to it.
 - **Step 5** (Procrustes pose). The pose removed from frame t relative to
   the sequence's neutral frame, ``P_t P_n^-1``, against the same relative
   ground-truth head pose (``groundtruth/head_pose``): the rotation angle
@@ -133,14 +138,89 @@ class _Truth:
         return self._images[key]
 
     def true_positions(self, index: int, points_mm: np.ndarray, anatomical: bool) -> np.ndarray:
-        """Posed raw position where frame ``index`` shows each truth point (IDW of 4)."""
+        """Posed raw position where frame ``index`` shows each truth point (barycentric)."""
         span = self._span("vertex_offsets", index)
         key = self.raw[ANATOMICAL if anatomical else "groundtruth/canonical_mm"][span]
-        distance, nearest = cKDTree(key).query(points_mm, k=4)
-        weight = 1.0 / np.maximum(distance, 1e-6)
-        weight /= weight.sum(axis=1, keepdims=True)
-        vertices = np.asarray(self.raw["vertices_mm"][span], np.float64)
-        return np.einsum("nk,nkd->nd", weight, vertices[nearest])
+        faces = self.raw["faces_v"][self._span("face_offsets", index)]
+        vertices = self.raw["vertices_mm"][span]
+        return barycentric_truth(key, faces, vertices, points_mm)
+
+
+def locate_on_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                   k: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closest point on a triangle mesh to each point, exactly.
+
+    Candidates are the ``k`` triangles with the nearest centroids; a point
+    whose ``k``-th centroid is not beyond ``d + r`` (``d`` its best distance
+    so far, ``r`` the largest centroid-to-corner distance of any triangle, so
+    that no unseen triangle can be nearer) is checked against every triangle
+    with a centroid within ``d + r``.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (f, 3) int
+    points : (m, 3) float
+
+    Returns
+    -------
+    triangle : (m,) int64
+        Index of the face holding the closest point.
+    barycentric : (m, 3) float64
+        Its weights on that face's corners (sum 1).
+    distance : (m,) float64
+    """
+    from trimesh.triangles import closest_point, points_to_barycentric
+    corners = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    centroids = corners.mean(axis=1)
+    reach = float(np.linalg.norm(corners - centroids[:, None], axis=2).max(initial=0.0))
+    tree = cKDTree(centroids)
+    k = min(k, len(corners))
+    centroid_distance, candidates = tree.query(points, k=k)
+    candidates = candidates.reshape(len(points), k)
+    nearest = closest_point(corners[candidates.ravel()], np.repeat(points, k, axis=0))
+    distance = np.linalg.norm(nearest.reshape(len(points), k, 3) - points[:, None], axis=2)
+    best = distance.argmin(axis=1)
+    rows = np.arange(len(points))
+    triangle, closest = candidates[rows, best], nearest.reshape(-1, k, 3)[rows, best]
+    d = distance[rows, best]
+    unsure = np.flatnonzero(np.asarray(centroid_distance).reshape(len(points), k)[:, -1]
+                            <= d + reach) if k < len(corners) else ()
+    for i in unsure:
+        ball = np.asarray(tree.query_ball_point(points[i], d[i] + reach), np.int64)
+        near = closest_point(corners[ball], np.repeat(points[i:i + 1], len(ball), axis=0))
+        j = int(np.linalg.norm(near - points[i], axis=1).argmin())
+        triangle[i], closest[i] = ball[j], near[j]
+    d = np.linalg.norm(closest - points, axis=1)
+    weights = points_to_barycentric(corners[triangle], closest, method="cramer")
+    return triangle.astype(np.int64), weights, d
+
+
+def barycentric_truth(key_mm: np.ndarray, faces: np.ndarray, posed_mm: np.ndarray,
+                      points_mm: np.ndarray) -> np.ndarray:
+    """Where a posed mesh shows points given in its key coordinates.
+
+    Parameters
+    ----------
+    key_mm : (n, 3) float
+        Each vertex's key (canonical or anatomical) coordinates, mm.
+    faces : (f, 3) int
+    posed_mm : (n, 3) float
+        The same vertices as posed in the frame, mm.
+    points_mm : (m, 3) float
+        Points in key coordinates (on or near the key surface).
+
+    Returns
+    -------
+    (m, 3) float64
+        The closest key-surface point's barycentric weights applied to its
+        triangle's posed corners: exact for the piecewise-linear surface.
+    """
+    faces = np.asarray(faces, np.int64)
+    triangle, weights, _ = locate_on_mesh(key_mm, faces, points_mm)
+    posed = np.asarray(posed_mm, np.float64)[faces[triangle]]
+    return np.einsum("nk,nkd->nd", weights, posed)
 
 
 def _hull_mask(points: np.ndarray, shape) -> np.ndarray:
