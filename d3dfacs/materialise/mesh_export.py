@@ -1,19 +1,26 @@
-"""Mesh files with their appearance: OBJ + MTL + PNG, PLY with UVs and colours, GLB.
+"""Mesh files with their appearance: OBJ + MTL + PNG, PLY with colours, GLB.
 
 One frame of a stage becomes files that common viewers (MeshLab, Blender,
-trimesh, three.js) open with its look:
+Open3D, trimesh, three.js) open with its look:
 
 ``obj``
     ``<frame>.obj`` with ``vt`` texture coordinates and, where the stage has
     per-vertex colours, ``v x y z r g b``; where the frame has a texture
-    (raw frames), ``<frame>.mtl`` (``map_Kd``) and ``<frame>.png``.
+    (raw frames; the registered texture for ``meshes:``), ``<frame>.mtl``
+    (``map_Kd``) and ``<frame>.png``. A registered mesh's texture is made to
+    agree with its vertex colours (:func:`texture_for_vertex_colours`): the
+    pixels its frame's scan does not cover are painted with the filled
+    vertex colours, never left black under a filled vertex.
 ``ply``
-    Binary PLY with per-vertex ``s t`` and ``red green blue``, the vertices
-    and faces of the OBJ. PLY has one texture coordinate per vertex: a raw
-    seam vertex (several ``vt``) gets that of its first face corner
-    (:func:`vertex_uvs`), so a renderer texturing the PLY smears the
-    triangles across a seam; use the OBJ for texturing. Raw frames' colours
-    are the texture's pixel at each vertex's UV (nearest pixel centre).
+    Binary PLY with per-vertex ``red green blue`` (uchar), the vertices and
+    faces of the OBJ: the standard colour properties, which trimesh reads
+    as ``visual.vertex_colors`` and Open3D and MeshLab as vertex colours.
+    Raw frames' colours are the texture's pixel at each vertex's UV
+    (nearest pixel centre; a seam vertex's UV is that of its first face
+    corner, :func:`vertex_uvs`). Texture coordinates ``s t`` are written
+    only for a mesh without colours: a PLY with both is read by trimesh as
+    a texture with a placeholder image, its colours put aside; use the OBJ
+    for texturing.
 ``glb``
     glTF binary (through trimesh) with vertex colours, for registered meshes
     (``meshes:<method>``): one topology for every frame.
@@ -28,7 +35,7 @@ import os
 import numpy as np
 
 from ..errors import ParameterError
-from ..geometry.raster import uv_to_px
+from ..geometry.raster import rasterise_interpolate, uv_to_px
 
 MESH_FORMATS = ("obj", "ply", "glb")
 
@@ -58,11 +65,65 @@ def texture_colours(texture: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     off the image takes the nearest edge pixel, a non-finite one pixel
     [0, 0]. Clipped as floats before the cast, which is undefined for a
     float past int64 (a finite ``vt`` of 1e20 is valid OBJ)."""
-    rows, cols = texture.shape[:2]
+    rows, cols = _nearest_pixels(uvs, texture.shape[:2])
+    return texture[rows, cols]
+
+
+def _nearest_pixels(uvs: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, cols)`` of the pixel whose centre is nearest each UV (as :func:`texture_colours`)."""
+    rows, cols = shape
     px = np.nan_to_num(uv_to_px(np.asarray(uvs, dtype=np.float64), (rows, cols)),
                        nan=0.0, posinf=np.inf, neginf=-np.inf)
     px = np.rint(np.clip(px, 0.0, [cols - 1.0, rows - 1.0])).astype(np.int64)
-    return texture[px[:, 1], px[:, 0]]
+    return px[:, 1], px[:, 0]
+
+
+def texture_for_vertex_colours(texture: np.ndarray, covered: np.ndarray, uvs: np.ndarray,
+                               faces: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """A registered frame's texture made to agree with its mesh's vertex colours.
+
+    Where the frame's scan covers the texture, its pixels are kept. The
+    uncovered pixels inside the mesh's UV triangles take the vertex colours
+    interpolated across the triangle (the filled colours of filled
+    vertices); the uncovered pixels beyond the mesh take the nearest such
+    pixel, so a renderer's filtering never blends in black. Last, the pixel
+    nearest each vertex's UV takes the vertex's colour, so that sampling
+    the texture at a vertex gives its colour (where covered they already
+    agree up to the sampling's rounding, :func:`~d3dfacs.transforms.views.
+    sample_frames`).
+
+    Parameters
+    ----------
+    texture : (rows, cols, 3) uint8
+    covered : (rows, cols) bool
+        The texture's pixels the frame's registered scan covers.
+    uvs : (n, 2) float
+        Per-vertex OBJ texture coordinates into ``texture``.
+    faces : (f, 3) int
+    colours : (n, 3) uint8
+
+    Returns
+    -------
+    (rows, cols, 3) uint8
+    """
+    shape = texture.shape[:2]
+    covered = np.asarray(covered, bool)
+    if covered.shape != shape:
+        raise ParameterError(f"texture mask has shape {covered.shape}, the texture {shape}")
+    out = np.array(texture, dtype=np.uint8, copy=True)
+    face_index, painted = rasterise_interpolate(uv_to_px(uvs, shape), faces, faces,
+                                                np.asarray(colours, np.float64), shape)
+    hole = ~covered & (face_index >= 0)
+    out[hole] = np.clip(np.rint(painted[hole]), 0, 255).astype(np.uint8)
+    known = covered | hole
+    if known.any() and not known.all():
+        from scipy import ndimage
+        near_y, near_x = ndimage.distance_transform_edt(~known, return_distances=False,
+                                                       return_indices=True)
+        out[~known] = out[near_y[~known], near_x[~known]]
+    rows, cols = _nearest_pixels(uvs, shape)
+    out[rows, cols] = colours
+    return out
 
 
 def _write_png(path: str, rgb: np.ndarray) -> None:
@@ -72,7 +133,8 @@ def _write_png(path: str, rgb: np.ndarray) -> None:
 
 
 def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=None, *,
-                 texture=None, colours=None, header: str = "") -> list[str]:
+                 texture=None, colours=None, texture_mask=None,
+                 header: str = "") -> list[str]:
     """Write one frame's mesh as ``fmt``; returns the paths written.
 
     Parameters
@@ -89,6 +151,10 @@ def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=N
         The frame's UV texture.
     colours : (n, 3) uint8, optional
         Per-vertex colours.
+    texture_mask : (rows, cols) bool, optional
+        The texture's pixels the frame's scan covers. Given with per-vertex
+        ``uvs`` and ``colours`` (a registered mesh), the OBJ's texture is
+        :func:`texture_for_vertex_colours`.
     header : str
         A comment for formats that have comments.
     """
@@ -96,6 +162,9 @@ def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=N
         raise ParameterError(f"mesh format must be one of {', '.join(MESH_FORMATS)}, not {fmt!r}")
     vertices = np.asarray(vertices_mm)
     if fmt == "obj":
+        if (texture is not None and texture_mask is not None and colours is not None
+                and uvs is not None and faces_vt is None):
+            texture = texture_for_vertex_colours(texture, texture_mask, uvs, faces_v, colours)
         return _export_obj(path_stem, vertices, uvs, faces_v, faces_vt, texture, colours, header)
     if fmt == "glb":
         return _export_glb(path_stem, vertices, faces_v, colours)
@@ -103,7 +172,9 @@ def export_frame(path_stem: str, fmt: str, vertices_mm, uvs, faces_v, faces_vt=N
     per_vertex = None if uvs is None else vertex_uvs(len(vertices), faces_v, faces_vt, uvs)
     if colours is None and texture is not None and per_vertex is not None:
         colours = texture_colours(texture, np.nan_to_num(per_vertex))
-    write_ply(f"{path_stem}.ply", vertices, faces_v, uvs=per_vertex, colours=colours)
+    # s t only without colours: with both, trimesh reads a placeholder texture
+    write_ply(f"{path_stem}.ply", vertices, faces_v, colours=colours,
+              uvs=per_vertex if colours is None else None)
     return [f"{path_stem}.ply"]
 
 

@@ -66,17 +66,19 @@ def _frame_meshes(parent, item: Item) -> Iterator[tuple[int, np.ndarray, np.ndar
 
 
 def _appearance(parent, item: Item):
-    """``index -> (texture, colours)`` of a prefix's frames (either may be None).
+    """``index -> (texture, colours, texture_mask)`` of a prefix's frames (any may be None).
 
     Raw frames have their texture; registered meshes their colours and, as
     texture, the frame's globally registered texture, the UV space their
-    ``uv_grid`` points into.
+    ``uv_grid`` points into, with its coverage mask (the export paints the
+    uncovered pixels with the filled vertex colours).
     """
     def optional(path):
         try:
             return open_path(parent, path)
         except StoreError:
             return None
+    mask = None
     if item.step == RAW_STEP:
         texture, colours = optional(f"{item.prefix}/texture"), None
     else:
@@ -86,8 +88,8 @@ def _appearance(parent, item: Item):
         hit = derived[(derived["sequence_id"] == item.sequence_id)
                       & (derived["step"] == global_step(method))]
         texture = optional(f"{hit.iloc[0]['array_path']}/texture") if len(hit) else None
-    return lambda index: (None if texture is None else texture[index],
-                          None if colours is None else colours[index])
+        mask = optional(f"{hit.iloc[0]['array_path']}/mask") if len(hit) else None
+    return lambda index: tuple(None if a is None else a[index] for a in (texture, colours, mask))
 
 
 def _write_meshes(parent, fmt: str, stage: Stage, sequence, items, frames, root: str,
@@ -105,10 +107,10 @@ def _write_meshes(parent, fmt: str, stage: Stage, sequence, items, frames, root:
         for index, vertices, uvs, faces_v, faces_vt, source in guarded(
                 _frame_meshes(parent, item), f"{parent.url}: zarr/{item.prefix}"):
             frame = int(numbers.get(index, index))
-            texture, colours = appearance(index)
+            texture, colours, mask = appearance(index)
             for target in export_frame(
                     os.path.join(root, folder, f"{frame:06d}"), fmt, vertices, uvs, faces_v,
-                    faces_vt, texture=texture, colours=colours,
+                    faces_vt, texture=texture, colours=colours, texture_mask=mask,
                     header=f"d3dfacs {sequence.sequence_id} frame {frame} ({item.step})"):
                 rows.append(_manifest_row(sequence, stage, item.step,
                                           os.path.relpath(target, root), target, source,
