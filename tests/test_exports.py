@@ -74,7 +74,7 @@ def expected_vertex_colours(texture, uvs, faces_v, faces_vt, n_vertices):
     return colours, first_vt
 
 
-def test_raw_ply_has_uvs_and_texture_colours(exported, pipeline_store):
+def test_raw_ply_has_texture_colours_as_vertex_colours(exported, pipeline_store):
     import trimesh
     report = exported[("raw", "ply")]
     row = rows(report, "raw", ".ply").iloc[3]
@@ -82,14 +82,11 @@ def test_raw_ply_has_uvs_and_texture_colours(exported, pipeline_store):
     mesh = trimesh.load(f"{report.out}/{row.path}", process=False, force="mesh")
     assert len(mesh.vertices) == len(vertices)
     np.testing.assert_array_equal(mesh.faces, faces_v)
-    data = mesh.metadata["_ply_raw"]["vertex"]["data"]
     colours, first_vt = expected_vertex_colours(texture, uvs, faces_v, faces_vt, len(vertices))
     used = np.array(sorted(first_vt))
-    np.testing.assert_array_equal(
-        np.stack([data["red"], data["green"], data["blue"]], axis=1)[used], colours[used])
-    np.testing.assert_array_equal(np.stack([data["s"], data["t"]], axis=1)[used],
-                                  uvs[[first_vt[v] for v in used]])
-    np.testing.assert_array_equal(mesh.visual.uv[used], uvs[[first_vt[v] for v in used]])
+    # the colours are what trimesh shows (no s t beside them: trimesh would read a texture)
+    np.testing.assert_array_equal(mesh.visual.vertex_colors[used, :3], colours[used])
+    assert "s" not in mesh.metadata["_ply_raw"]["vertex"]["data"].dtype.names
 
 
 def obj_vertex_colours(path) -> np.ndarray:
@@ -109,6 +106,7 @@ def test_registered_meshes_carry_their_colours_and_texture(exported, pipeline_st
     uv_grid = pipeline_store.open_array(f"{prefix}/uv_grid")[...]
     global_texture = open_output(pipeline_store, sequence.prefixes[f'global:{DEFAULT_METHOD}'],
                                  "texture")
+    global_mask = open_output(pipeline_store, sequence.prefixes[f'global:{DEFAULT_METHOD}'], "mask")
     faces = pipeline_store.open_array(f"{prefix}/faces")[...]
     chosen = rows(report, meshes_step(DEFAULT_METHOD), f".{fmt}")
     assert len(chosen) == 14
@@ -119,9 +117,13 @@ def test_registered_meshes_carry_their_colours_and_texture(exported, pipeline_st
         index = int(row.frame_index)
         colours = stored_colours[index]
         if fmt == "obj":
-            # Textured with the frame's globally registered texture (uv_grid's UV space).
+            # Textured with the frame's globally registered texture (uv_grid's UV space),
+            # its uncovered pixels painted with the vertex colours.
             image = np.asarray(mesh.visual.material.image.convert("RGB"))
-            np.testing.assert_array_equal(image, global_texture[index])
+            covered = global_mask[index]
+            np.testing.assert_array_equal(image[covered], global_texture[index][covered])
+            px = np.rint(uv_to_px(uv_grid, image.shape[:2])).astype(int)
+            np.testing.assert_array_equal(image[px[:, 1], px[:, 0]], colours)
             assert len(mesh.faces) == len(faces)   # corner by corner: trimesh drops unused v
             np.testing.assert_allclose(mesh.vertices[mesh.faces], stored_vertices[index][faces],
                                        atol=6e-5)
@@ -130,13 +132,7 @@ def test_registered_meshes_carry_their_colours_and_texture(exported, pipeline_st
             continue
         np.testing.assert_array_equal(mesh.faces, faces)
         np.testing.assert_array_equal(mesh.vertices, stored_vertices[index])
-        if fmt == "ply":
-            data = mesh.metadata["_ply_raw"]["vertex"]["data"]
-            np.testing.assert_array_equal(np.stack([data["red"], data["green"], data["blue"]], 1),
-                                          colours)
-            np.testing.assert_array_equal(mesh.visual.uv, uv_grid)
-        else:
-            np.testing.assert_array_equal(mesh.visual.vertex_colors[:, :3], colours)
+        np.testing.assert_array_equal(mesh.visual.vertex_colors[:, :3], colours)
 
 
 def test_glb_needs_registered_meshes(pipeline_store, tmp_path):
