@@ -70,7 +70,7 @@ def texture_colours(texture: np.ndarray, uvs: np.ndarray) -> np.ndarray:
 
 
 def _nearest_pixels(uvs: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """``(rows, cols)`` of the pixel whose centre is nearest each UV (as :func:`texture_colours`)."""
+    """Row and column of the pixel whose centre is nearest each UV (as texture_colours)."""
     rows, cols = shape
     px = np.nan_to_num(uv_to_px(np.asarray(uvs, dtype=np.float64), (rows, cols)),
                        nan=0.0, posinf=np.inf, neginf=-np.inf)
