@@ -25,11 +25,11 @@ def vector_splits(pipeline_store, tmp_path_factory):
 def test_dataset_items_are_the_rows_of_load(vector_splits):
     X_train, y_train, X_test, y_test = load(vector_splits, fold=0)
     for part, X, y in (("train", X_train, y_train), ("test", X_test, y_test)):
-        ds = d3dfacs.splits.open(vector_splits, fold=0, part=part)
+        ds = d3dfacs.splits.open(vector_splits, fold=0, split=part)
         assert len(ds) == len(X) > 0
         for i in range(len(ds)):
             x, label = ds[i]
-            assert x.dtype == np.float32 and label.dtype == np.int8
+            assert x.dtype == np.float32 and label.dtype == np.float32
             np.testing.assert_array_equal(x, X[i])
             np.testing.assert_array_equal(label, y[i])
         np.testing.assert_array_equal(ds[-1][0], X[-1])
@@ -37,14 +37,14 @@ def test_dataset_items_are_the_rows_of_load(vector_splits):
             ds[len(ds)]
         with pytest.raises(TypeError):
             ds[0:2]
-    with pytest.raises(ParameterError, match="part"):
-        d3dfacs.splits.open(vector_splits, part="validation")
+    with pytest.raises(ParameterError, match="split"):
+        d3dfacs.splits.open(vector_splits, split="validation")
     with pytest.raises(ParameterError, match="no fold 7"):
         d3dfacs.splits.open(vector_splits, fold=7)
 
 
 def test_hf_dataset_without_the_extra_is_a_one_line_error(vector_splits, monkeypatch):
-    ds = d3dfacs.splits.open(vector_splits, fold=1, part="test")
+    ds = d3dfacs.splits.open(vector_splits, fold=1, split="test")
     monkeypatch.setitem(sys.modules, "datasets", None)   # the extra absent: import fails
     with pytest.raises(ParameterError, match=r"d3dfacs\[hf\]"):
         ds.to_hf_dataset()
@@ -53,13 +53,13 @@ def test_hf_dataset_without_the_extra_is_a_one_line_error(vector_splits, monkeyp
 def test_hf_dataset_has_every_row_and_label_of_the_fold(vector_splits):
     datasets = pytest.importorskip("datasets", reason="the 'hf' extra (pip install "
                                    "'d3dfacs[hf]') is not installed")
-    ds = d3dfacs.splits.open(vector_splits, fold=1, part="test")
+    ds = d3dfacs.splits.open(vector_splits, fold=1, split="test")
     hf = ds.to_hf_dataset()
     assert isinstance(hf, datasets.Dataset) and len(hf) == len(ds) > 0
     assert {"x", "y", "sequence_id", "subject", "frame"} <= set(hf.column_names)
     _, _, X_test, y_test = load(vector_splits, fold=1)
     np.testing.assert_array_equal(np.asarray(hf["x"], np.float32), X_test)
-    np.testing.assert_array_equal(np.asarray(hf["y"], np.int8), y_test)
+    np.testing.assert_array_equal(np.asarray(hf["y"], np.float32), y_test)
     assert list(hf["sequence_id"]) == list(ds.rows["sequence_id"])
 
 
@@ -81,7 +81,7 @@ def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, 
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    ds = d3dfacs.splits.open(work / "splits", fold=0, part="train")
+    ds = d3dfacs.splits.open(work / "splits", fold=0, split="train")
     x, _ = ds[0]
     row = ds.rows.iloc[0]
     oracle = d3dfacs.open_store(work / "store")  # the read side: .sequence(...)
@@ -92,6 +92,6 @@ def test_reference_splits_from_a_relative_store_url_open_elsewhere(tiny_corpus, 
     # Store and splits moved together: the folder-relative URL finds the store.
     moved = tmp_path / "moved"
     shutil.move(str(work), str(moved))
-    ds = d3dfacs.splits.open(moved / "splits", fold=0, part="train")
+    ds = d3dfacs.splits.open(moved / "splits", fold=0, split="train")
     np.testing.assert_array_equal(ds[0][0], x)
     assert not os.path.exists(work)

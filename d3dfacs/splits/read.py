@@ -98,9 +98,19 @@ def _open_recorded_store(directory: Path, meta: dict):
                      "pass store= (d3dfacs.splits.open(DIR, store=Store.open(URL)))")
 
 
-def _split_subjects(directory: Path, fold: int, split: str) -> set[str]:
-    if split not in ("train", "test"):
+#: The two sides of a fold, as ``splits.parquet``'s ``split`` column spells them.
+SPLITS = ("train", "test")
+
+
+def check_split(split: str) -> str:
+    """``split`` if it is ``"train"`` or ``"test"``, else a one-line ParameterError."""
+    if split not in SPLITS:
         raise ParameterError(f"split must be 'train' or 'test', not {split!r}")
+    return split
+
+
+def _split_subjects(directory: Path, fold: int, split: str) -> set[str]:
+    check_split(split)
     splits = pq.read_table(directory / "splits.parquet").to_pandas()
     return _fold_subjects(splits, directory, fold, split)
 
@@ -233,6 +243,11 @@ def iter_batches(directory, fold: int = 0, split: str = "train", batch_size: int
     ``labels.parquet`` is read one row group at a time. Every row of the
     split is yielded exactly once; the last batch may be short.
 
+    ``y`` is float32 (0.0/1.0), like :class:`~.dataset.SplitDataset`'s, so
+    ``torch.from_numpy(y)`` is the target ``BCEWithLogitsLoss`` takes (an
+    int8 target makes it fail); :func:`load` keeps compact int8 for
+    scikit-learn.
+
     Parameters
     ----------
     directory : path
@@ -245,7 +260,8 @@ def iter_batches(directory, fold: int = 0, split: str = "train", batch_size: int
     Yields
     ------
     X : (b, d) float32 (or (b, *frame_shape) for references)
-    y : (b, n_aus) int8
+    y : (b, n_aus) float32
+        Multi-hot, in the order of ``splits.json["label_columns"]``.
     """
     if batch_size < 1:
         raise ParameterError(f"batch_size {batch_size}: must be at least 1")
@@ -265,9 +281,9 @@ def iter_batches(directory, fold: int = 0, split: str = "train", batch_size: int
                                         list(subjects)))
         if len(chosen):
             y = np.stack([table.column(c).to_numpy()[chosen] for c in columns], axis=1) \
-                if columns else np.zeros((len(chosen), 0), np.int8)
+                if columns else np.zeros((len(chosen), 0), np.float32)
             pending_rows.append(chosen + offset)
-            pending_y.append(y.astype(np.int8))
+            pending_y.append(y.astype(np.float32))
             n_pending += len(chosen)
         offset += table.num_rows
         while n_pending >= batch_size:
