@@ -16,12 +16,15 @@ the other steps (the registrations) still compile on their first use.
 """
 from __future__ import annotations
 
+import logging
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import D3dfacsError
+
+log = logging.getLogger(__name__)
 
 #: The micro corpus: sizes do not change a kernel's argument types.
 MICRO = {"preset": "tiny", "subjects": 1, "sequences": 1, "n_frames": 3}
@@ -40,8 +43,13 @@ class CompileReport:
                 f"{self.seconds:.1f} s; {self.kernels} cached kernel(s) in {self.cache_dir}")
 
 
-def compile_kernels() -> CompileReport:
+def compile_kernels(progress: bool = True) -> CompileReport:
     """Compile (or load, if cached) the kernels of a synth, ingest and rasterise.
+
+    Parameters
+    ----------
+    progress : bool
+        A bar over the three stages (synth, ingest, rasterise; ~10 s cold).
 
     Returns
     -------
@@ -54,25 +62,45 @@ def compile_kernels() -> CompileReport:
         shows here rather than in the user's first job).
     """
     from .runtime.cachedir import numba_cache_dir
+    from .runtime.progress import progress_bar
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="d3dfacs-compile-") as tmp:
-        _micro_job(Path(tmp))
     folder = numba_cache_dir()
+    log.info("compile: kernels cached in %s", folder)
+    with tempfile.TemporaryDirectory(prefix="d3dfacs-compile-") as tmp, \
+            progress_bar("compile", total=len(STAGES), unit="stage", enabled=progress) as bar:
+        for stage in _micro_job(Path(tmp)):
+            bar.set_postfix_str(stage)
+            bar.update(1)
     kernels = sum(1 for _ in folder.rglob("*.nbi")) if folder.is_dir() else 0
     return CompileReport(folder, kernels, time.perf_counter() - started)
 
 
-def _micro_job(tmp: Path) -> None:
+#: The micro job's stages, in order (one count each of the bar).
+STAGES = ("synth", "ingest", "run rasterise")
+
+
+def _micro_job(tmp: Path):
+    """Run the micro job in ``tmp``, yielding each stage's name once it is done."""
     from .ingest.ingest_raw import ingest
     from .store import Store
     from .synth import generate_corpus
     from .transforms import run
     raw, store_dir = tmp / "raw", tmp / "store"
+    stage = time.perf_counter()
     generate_corpus(raw, **MICRO, progress=False, workers=1)
+    log.info("compile: synth wrote the micro corpus %s in %.1f s", raw, time.perf_counter() - stage)
+    yield STAGES[0]
+    stage = time.perf_counter()
     report = ingest(raw, store_dir, workers=1, progress=False)
     if report.quarantined:
         raise D3dfacsError(f"compile: the micro corpus did not ingest: {report.summary()}")
+    log.info("compile: ingest read %s, wrote the store %s in %.1f s", raw, store_dir,
+             time.perf_counter() - stage)
+    yield STAGES[1]
+    stage = time.perf_counter()
     result = run(Store.open(str(store_dir), mode="r+"), "rasterise", executor="serial",
                  progress=False)
     if result.failed or result.blocked:
         raise D3dfacsError(f"compile: rasterise failed: {result.failed or result.blocked}")
+    log.info("compile: run rasterise on %s in %.1f s", store_dir, time.perf_counter() - stage)
+    yield STAGES[2]

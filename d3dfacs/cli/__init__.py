@@ -46,10 +46,8 @@ def add_common_options(parser) -> None:
 
 
 def _configure_logging(verbose: int) -> None:
-    import logging
-    level = logging.WARNING if not verbose else logging.INFO if verbose == 1 else logging.DEBUG
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("d3dfacs").setLevel(level)
+    from ._common import configure_logging
+    configure_logging(verbose)
 
 
 def build_parser() -> argparse.ArgumentParser:

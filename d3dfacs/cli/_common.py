@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 
 from ..errors import ParameterError
+from ..runtime.log import configure_logging  # noqa: F401 (-v/-vv of every command)
 
 
 def add_store_arguments(parser) -> None:

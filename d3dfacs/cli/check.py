@@ -43,7 +43,7 @@ def run(args) -> int:
 
         report = repair_store(args.store, storage_options=options, deep=args.deep,
                               plan_only=args.plan, lock_timeout=args.lock_timeout,
-                              on_lock_wait=waiting)
+                              on_lock_wait=waiting, progress=not args.quiet)
         print(report.summary())
         if args.plan:
             return 0 if report.ok else 1
@@ -52,6 +52,7 @@ def run(args) -> int:
         for problem in after.problems:
             print(f"  {problem}")
         return 0 if report.ok else (1 if after.ok else 2)
-    report = check_store(args.store, storage_options=options, deep=args.deep)
+    report = check_store(args.store, storage_options=options, deep=args.deep,
+                         progress=not args.quiet)
     print(report.summary())
     return 0 if report.ok else 1

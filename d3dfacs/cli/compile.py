@@ -20,5 +20,5 @@ def configure(parser) -> None:
 
 def run(args) -> int:
     from ..precompile import compile_kernels
-    print(compile_kernels().summary())
+    print(compile_kernels(progress=not args.quiet).summary())
     return 0

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -36,6 +37,20 @@ from .sources import (METHOD_LABELS, check_methods, frame_canonical_mesh, frame_
                       step_outputs)
 from .tracking import (REFERENCES, code_set, paper_scale, paper_table2, sequence_difficulty,
                        sequence_means, table2, tracking_errors)
+
+log = logging.getLogger(__name__)
+
+#: The phases of :func:`evaluate` its progress bar counts (``compute`` only
+#: with ``compute=True``), named as in ``EvaluationResult.timings_s`` (plus
+#: ``write``: the tables, figures and report.md).
+PHASES = ("compute", "tracking", "dense", "model", "groundtruth_steps", "write")
+
+
+def _phase_done(bar, name: str, seconds: float, what: str) -> None:
+    """Count one phase on the bar; log what it read or wrote (INFO)."""
+    log.info("evaluate: %s: %s (%.1f s)", name, what, seconds)
+    bar.set_postfix_str(f"{name} done")
+    bar.update(1)
 
 
 @dataclass
@@ -275,18 +290,22 @@ def evaluate(store, methods=None, where=None, out="evaluation", *, model: str | 
         and not ``overwrite`` (raised before any work).
     """
     target = check_out(out, overwrite=overwrite)
-    with staged_out(target, overwrite=overwrite) as work:
+    phases = len(PHASES) - (0 if compute else 1)
+    with staged_out(target, overwrite=overwrite) as work, \
+            progress_bar("evaluate", total=phases, unit="phase", enabled=progress) as bar:
         result = _evaluate(store, methods, where, work, model=model, compute=compute,
                            frame_step=frame_step, figure4_sequences=figure4_sequences,
                            max_components=max_components, n_samples=n_samples,
                            max_vertices=max_vertices, seed=seed, executor=executor,
-                           workers=workers, progress=progress)
+                           workers=workers, progress=progress, bar=bar)
+    log.info("evaluate: wrote %s (%d table(s), %d figure(s))", target, len(result.tables),
+             len(result.figures))
     return result.moved_to(target)
 
 
 def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
               figure4_sequences, max_components, n_samples, max_vertices, seed, executor,
-              workers, progress) -> EvaluationResult:
+              workers, progress, bar) -> EvaluationResult:
     """:func:`evaluate`'s work, writing into the existing folder ``out``."""
     timings = {}
     started = time.perf_counter()
@@ -306,6 +325,9 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
                              "(ingest a synthetic corpus with with_groundtruth=True)")
     models = _models(store)
     model_name = model or ("default" if "default" in models else next(iter(models), None))
+    log.info("evaluate: reads %s: %d sequence(s) with ground truth (%d skipped), methods %s, "
+             "model %s", store.url, len(with_truth), len(skipped), ", ".join(methods),
+             model_name or "none")
     if compute:
         model_method = models.get(model_name, {}).get("method", DEFAULT_METHOD)
         compute_missing(store, with_truth, methods, model=model, model_method=model_method,
@@ -313,6 +335,7 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
         store.refresh()
         models = _models(store)
         timings["compute"] = time.perf_counter() - started
+        _phase_done(bar, "compute", timings["compute"], "ran the missing steps")
     missing = missing_outputs(store, with_truth, methods)
     if model is not None and model not in models:
         missing = pd.concat([missing, pd.DataFrame([{"sequence_id": AGGREGATE_ID,
@@ -325,6 +348,8 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
     means = sequence_means(per_frame)
     t2 = table2(means)
     timings["tracking"] = time.perf_counter() - phase
+    _phase_done(bar, "tracking", timings["tracking"],
+                f"read the landmarks of {', '.join(methods)} for {len(means)} sequence row(s)")
 
     phase = time.perf_counter()
     fig4 = set(_figure4_choice(with_truth, figure4_sequences))
@@ -351,6 +376,9 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
                     else pd.DataFrame(columns=["sequence_id", "method", "is_neutral", "folds"]))
     dense_sequences = pooled_table(pooled, dense_frames)
     timings["dense"] = time.perf_counter() - phase
+    _phase_done(bar, "dense", timings["dense"],
+                f"read the warps of {len(dense_sequences)} sequence-method row(s), "
+                f"wrote {len(figure_files)} Figure-4 image(s)")
 
     phase = time.perf_counter()
     curves, model_info = None, {"note": "No model in the store (build one with "
@@ -363,11 +391,16 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
     elif model_name is not None:
         model_info = {"note": f"Model `{model_name}` is not built (missing)."}
     timings["model"] = time.perf_counter() - phase
+    _phase_done(bar, "model", timings["model"], f"model {model_name}: " + (
+        "quality curves" if curves is not None else model_info.get("note", "")))
 
     phase = time.perf_counter()
     gt_tables, gt_figure, gt_section = evaluate_chains(store, with_truth, methods, out,
                                                        frame_step=max(frame_step, 4))
     timings["groundtruth_steps"] = time.perf_counter() - phase
+    _phase_done(bar, "groundtruth_steps", timings["groundtruth_steps"],
+                f"{len(gt_tables)} table(s)")
+    phase = time.perf_counter()
     head = headline(methods + REFERENCES, means, pooled, dense_frames)
     best = best_method(head, methods)
     difficulty = sequence_difficulty(store, with_truth)
@@ -405,6 +438,9 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
     text += f"\n## Best Step-2 method\n\n{best[1]}\n" + gt_section
     report_path = out / "report.md"
     report_path.write_text(text)
+    _phase_done(bar, "write", time.perf_counter() - phase,
+                f"wrote {len(files)} table file(s), {len(figure_files)} figure(s) and "
+                f"report.md in {out}")
     timings["total"] = time.perf_counter() - started
     return EvaluationResult(out, report_path, tables,
                             {k: out / v for k, v in figure_files.items()}, missing, timings,

@@ -1,6 +1,7 @@
 """The evaluation report: headline table, CSV + Parquet tables, ``report.md``."""
 from __future__ import annotations
 
+import logging
 import math
 import os
 from pathlib import Path
@@ -9,9 +10,12 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from ..runtime.log import format_bytes
 from .dense import ErrorHistogram, merge_histograms
 from .sources import METHOD_LABELS
 from .tracking import REFERENCE_LABELS
+
+log = logging.getLogger(__name__)
 
 #: Labels of the methods and of the reference rows.
 LABELS: dict[str, str] = {**METHOD_LABELS, **REFERENCE_LABELS}
@@ -70,6 +74,8 @@ def write_table(table: pd.DataFrame, out_dir: "str | os.PathLike", name: str) ->
     paths = {"csv": str(out_dir / f"{name}.csv"), "parquet": str(out_dir / f"{name}.parquet")}
     table.to_csv(paths["csv"], index=False)
     table.to_parquet(paths["parquet"], index=False)
+    log.debug("evaluate: wrote %s (%d rows) as %s.csv, %s.parquet (%s)", name, len(table),
+              name, name, format_bytes(sum(os.path.getsize(p) for p in paths.values())))
     return paths
 
 

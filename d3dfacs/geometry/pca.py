@@ -43,9 +43,11 @@ import numpy as np
 from ..errors import ParameterError
 
 __all__ = ["PCAResult", "streaming_pca", "iter_blocks", "dense_pca", "components_for_variance",
-           "GRAM_MAX_SAMPLES", "METHODS"]
+           "block_reads", "GRAM_MAX_SAMPLES", "METHODS"]
 
 Blocks = Callable[[], Iterator[np.ndarray]]
+#: ``on_block(done, total)``: after each block read; ``total`` None until known.
+OnBlock = Callable[[int, "int | None"], None]
 METHODS = ("auto", "gram", "randomized", "incremental")
 # Above this many rows "auto" switches from the exact Gram method (n² memory,
 # n_blocks² reads) to randomized subspace iteration.
@@ -101,7 +103,69 @@ def concatenated_blocks(sources, block_size: int = 256) -> Blocks:
     def blocks() -> Iterator[np.ndarray]:
         for reader in readers:
             yield from reader()
+    sizes = [_block_count(source, block_size) for source in sources]
+    if all(size is not None for size in sizes):
+        # Known without reading (shapes), for progress totals and "auto".
+        blocks.n_blocks = sum(n for n, _ in sizes)
+        blocks.n_rows = sum(rows for _, rows in sizes)
     return blocks
+
+
+def _block_count(source, block_size: int) -> tuple[int, int] | None:
+    """``(blocks, rows)`` of :func:`iter_blocks` over ``source``, from its
+    shape (or a reader's ``n_blocks``/``n_rows``); None if only reading tells."""
+    if callable(source):
+        n_blocks, n_rows = getattr(source, "n_blocks", None), getattr(source, "n_rows", None)
+        return None if n_blocks is None or n_rows is None else (int(n_blocks), int(n_rows))
+    rows = int(source.shape[0]) if hasattr(source, "shape") else len(source)
+    return -(-rows // int(block_size)), rows
+
+
+def block_reads(method: str, n_blocks: int, n_iter: int = 7) -> int:
+    """Blocks :func:`streaming_pca` reads with ``method`` over ``n_blocks``
+    blocks (the total its ``on_block`` progress counts to, less a counting
+    pass of ``"auto"`` over a reader of unknown length).
+
+    ``"randomized"`` reads every block ``1 + max(n_iter, 1)`` times; ``"gram"``
+    three times plus once per block pair row (``n_blocks²``); ``"incremental"`` once.
+    """
+    if method == "randomized":
+        return n_blocks * (1 + max(int(n_iter), 1))
+    if method == "gram":
+        return 3 * n_blocks + n_blocks * n_blocks
+    return n_blocks
+
+
+class _CountedBlocks:
+    """A block reader that reports every block read to ``on_block(done, total)``."""
+
+    def __init__(self, blocks: Blocks, n_blocks: int | None, on_block: OnBlock):
+        self._blocks, self.n_blocks, self._on_block = blocks, n_blocks, on_block
+        self.done, self.total = 0, None
+        self._plan = None
+
+    def plan(self, method: str, n_iter: int) -> None:
+        """Reads still to come are ``method``'s (after any counting pass so far)."""
+        self._plan = (method, n_iter, self.done)
+        self._set_total()
+
+    def _set_total(self) -> None:
+        if self._plan is not None and self.n_blocks is not None:
+            method, n_iter, before = self._plan
+            self.total = before + block_reads(method, self.n_blocks, n_iter)
+
+    def __call__(self) -> Iterator[np.ndarray]:
+        seen = 0
+        for block in self._blocks():
+            seen += 1
+            self.done += 1
+            self._on_block(self.done, self.total)
+            yield block
+        if self.n_blocks is None:  # one whole pass tells the count
+            self.n_blocks = seen
+            self._set_total()
+            if self.total is not None:  # say it now: a one-pass method ends here
+                self._on_block(self.done, self.total)
 
 
 @dataclass
@@ -320,7 +384,8 @@ def _incremental(blocks, n_components):
 def streaming_pca(blocks, *, n_components: int | None = None,
                   variance_kept: float | None = None, method: str = "auto",
                   dtype=np.float32, seed: int = 0, n_iter: int = 7, oversample: int = 10,
-                  max_components: int = 256, block_size: int = 256) -> PCAResult:
+                  max_components: int = 256, block_size: int = 256,
+                  on_block: OnBlock | None = None) -> PCAResult:
     """PCA of rows that arrive in blocks.
 
     Parameters
@@ -359,6 +424,12 @@ def streaming_pca(blocks, *, n_components: int | None = None,
         Upper bound on the components computed when ``n_components`` is None.
     block_size : int
         Rows per block when ``blocks`` is an array.
+    on_block : callable, optional
+        Progress: ``on_block(done, total)`` after every block read, ``total``
+        being :func:`block_reads` (None until the number of blocks is known:
+        a reader without ``n_blocks`` tells it by one whole pass, and is
+        called once more, with the same ``done``, when it does). A minute
+        of PCA on the full corpus is otherwise silent.
 
     Returns
     -------
@@ -377,14 +448,17 @@ def streaming_pca(blocks, *, n_components: int | None = None,
         raise ParameterError(f"variance_kept must be in (0, 1], got {variance_kept}")
     if n_iter < 0 or oversample < 0 or max_components < 1:
         raise ParameterError("n_iter and oversample must be >= 0 and max_components >= 1")
-    n_rows = None
-    if not callable(blocks):
-        n_rows = int(np.shape(blocks)[0]) if hasattr(blocks, "shape") else len(blocks)
+    known = _block_count(blocks, block_size)
+    n_rows = None if known is None else known[1]
     blocks = iter_blocks(blocks, block_size)
+    if on_block is not None:
+        blocks = _CountedBlocks(blocks, None if known is None else known[0], on_block)
     if method == "auto":
         if n_rows is None:
             n_rows = sum(np.shape(b)[0] for b in blocks())
         method = "gram" if n_rows <= GRAM_MAX_SAMPLES else "randomized"
+    if on_block is not None:
+        blocks.plan(method, n_iter)
     wanted = int(n_components) if n_components is not None else int(max_components)
     if method == "gram":
         mean, comps, eig, total, n = _gram(blocks, dtype)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from typing import Any, Mapping
 
 import numpy as np
@@ -12,10 +13,13 @@ import pandas as pd
 from .. import __version__
 from ..errors import ParameterError
 from ..geometry.pca import PCAResult, streaming_pca
+from ..runtime.progress import bar_callback, progress_bar
 from .linear import LinearModel
 from .morphable import MorphableModel, trained_on_frame
 
 __all__ = ["build_model", "jsonable"]
+
+log = logging.getLogger(__name__)
 
 
 def jsonable(value: Any) -> Any:
@@ -46,13 +50,24 @@ def _fingerprint(params: Mapping, trained_on: pd.DataFrame, *results: PCAResult)
     return digest.hexdigest()
 
 
+def _pca(label: str, blocks, n_components, common: Mapping, progress: bool) -> PCAResult:
+    """:func:`streaming_pca` with a progress bar over its block reads, logged."""
+    with progress_bar(label, unit="block", enabled=progress) as bar:
+        result = streaming_pca(blocks, n_components=n_components, on_block=bar_callback(bar),
+                               **common)
+    log.info("%s (%s): %d samples x %d values, %d component(s) kept of %.1f%% variance",
+             label, result.method, result.n_samples, result.mean.shape[0], result.n_components,
+             100 * float(result.explained_variance_ratio.sum()))
+    return result
+
+
 def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.ndarray,
                 trained_on=None, *, n_components: int | None = None,
                 n_texture_components: int | None = None,
                 variance_kept: float | None = 0.98, name: str = "model",
                 method: str = "auto", block_size: int = 256, seed: int = 0,
                 max_components: int = 256, texture_shape: tuple | None = None,
-                provenance: Mapping | None = None) -> MorphableModel:
+                provenance: Mapping | None = None, progress: bool = False) -> MorphableModel:
     """Build a morphable model by streaming PCA (the paper's Step 6).
 
     Parameters
@@ -78,6 +93,9 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
         Shape of one texture sample (default ``(n, 3)``).
     provenance : mapping, optional
         Extra provenance (for example the input store's fingerprint).
+    progress : bool
+        A bar per PCA (shape, texture) counting the blocks read over every
+        pass (:func:`d3dfacs.runtime.progress.progress_bar`).
 
     Returns
     -------
@@ -87,7 +105,7 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
     trained = trained_on_frame(trained_on)
     common = dict(method=method, block_size=block_size, seed=seed,
                   max_components=max_components, variance_kept=variance_kept)
-    shape_pca = streaming_pca(shape_blocks, n_components=n_components, **common)
+    shape_pca = _pca(f"build_model {name}: shape PCA", shape_blocks, n_components, common, progress)
     if shape_pca.mean.shape[0] != 3 * uv_grid.shape[0]:
         raise ParameterError(f"shape blocks have {shape_pca.mean.shape[0]} values per frame "
                              f"but uv_grid has {uv_grid.shape[0]} vertices")
@@ -97,7 +115,8 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
     texture = None
     texture_pca = None
     if texture_blocks is not None:
-        texture_pca = streaming_pca(texture_blocks, n_components=n_texture_components, **common)
+        texture_pca = _pca(f"build_model {name}: texture PCA", texture_blocks, n_texture_components, common,
+                           progress)
         if texture_pca.n_samples != shape_pca.n_samples:
             raise ParameterError(f"{texture_pca.n_samples} texture samples but "
                                  f"{shape_pca.n_samples} meshes")

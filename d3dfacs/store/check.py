@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Iterable, Mapping
@@ -66,6 +67,9 @@ from .subset import PARENT_ATTR, holds_raw
 from ..names import DONE, NAME_RULE, is_step
 from . import PUBLISHED, ROOT_ATTR, Store, _join, check_relative_path, manifest_sha256
 from .integrity import chunk_array_dir, damaged_chunks, links_out, missing_objects
+from ..runtime.progress import progress_bar
+
+log = logging.getLogger(__name__)
 
 QUARANTINE = "_quarantine"
 
@@ -290,7 +294,7 @@ def _deep_problems(store: Store, prefix: str, sequence_id: str, step,
 
 
 def check_store(url, *, storage_options: Mapping | None = None,
-                deep: bool = False) -> CheckReport:
+                deep: bool = False, progress: bool = False) -> CheckReport:
     """Check a store: catalogue, tables, Zarr root, every catalogued prefix.
 
     Parameters
@@ -299,6 +303,9 @@ def check_store(url, *, storage_options: Mapping | None = None,
     storage_options : dict, optional
     deep : bool
         Also decode every chunk of every catalogued array (reads all bytes).
+    progress : bool
+        A bar over the catalogued prefixes checked (``--deep`` reads every
+        byte of each: minutes on a corpus).
 
     Returns
     -------
@@ -334,14 +341,21 @@ def check_store(url, *, storage_options: Mapping | None = None,
     parent = attrs.get(PARENT_ATTR)
     prefixes = _catalogued_prefixes(tables, raw=holds_raw(parent))
     report.notes += _subset_notes(parent, tables)
-    for prefix, sequence_id, step in prefixes:
-        report.problems += _owned(_prefix_problems(store, prefix, sequence_id, step, deep),
-                                  prefix)
+    log.info("check %s: catalogue version %s, %d table(s); %d catalogued prefix(es)%s",
+             url, manifest.get("version"), len(TABLE_NAMES), len(prefixes),
+             ", decoding every chunk" if deep else "")
+    label = "check --deep" if deep else "check"
+    for prefix, sequence_id, step in progress_bar(label, iterable=prefixes, unit="prefix",
+                                                  enabled=progress):
+        found = _owned(_prefix_problems(store, prefix, sequence_id, step, deep), prefix)
+        log.debug("check: %s %s", prefix, f"{len(found)} problem(s)" if found else "OK")
+        report.problems += found
     report.checked["prefixes"] = len(prefixes)
     lost, unfinished = _uncatalogued(store, tables)
     report.problems += lost
     report.notes += unfinished
     report.notes += _layout_notes(store, prefixes)
+    log.info("check %s: %d problem(s), %d note(s)", url, len(report.problems), len(report.notes))
     return report
 
 
@@ -525,7 +539,7 @@ CATALOGUE_KINDS = {"current", "version_missing", "table_missing", "table_checksu
 
 def repair_store(url, *, storage_options: Mapping | None = None, deep: bool = False,
                  plan_only: bool = False, lock_timeout: float = 3600.0,
-                 on_lock_wait=None) -> CheckReport:
+                 on_lock_wait=None, progress: bool = False) -> CheckReport:
     """Check, then repair: restore the newest intact catalogue version past
     damaged tables or a rollback, drop duplicate key rows, take damaged
     prefixes out of the catalogue and move them to quarantine.
@@ -539,6 +553,8 @@ def repair_store(url, *, storage_options: Mapping | None = None, deep: bool = Fa
         ``run`` holds it; repair never rewrites tables beside one).
     on_lock_wait : callable, optional
         Called with the holder's description if the lock is taken.
+    progress : bool
+        As :func:`check_store`'s.
 
     Returns
     -------
@@ -550,7 +566,7 @@ def repair_store(url, *, storage_options: Mapping | None = None, deep: bool = Fa
     url, fs, root = Store._resolve(url, storage_options)
     store = Store(str(url), fs, root, "r+", storage_options)
     with store.run_lock(timeout=lock_timeout, on_wait=on_lock_wait):
-        report = check_store(url, storage_options=storage_options, deep=deep)
+        report = check_store(url, storage_options=storage_options, deep=deep, progress=progress)
         catalogue_damage = [p for p in report.problems if p.kind in CATALOGUE_KINDS
                             or (p.kind == "bad_path" and p.path.startswith("catalog/"))]
         problems = report.problems

@@ -7,6 +7,7 @@ version with an ``AGGREGATE_ID`` row.
 from __future__ import annotations
 
 import json
+import logging
 import time
 import uuid
 from dataclasses import asdict
@@ -19,10 +20,13 @@ from ..errors import D3dfacsError
 from ..names import DONE, FAILED
 from .base import AGGREGATE_ID, AggregateTransform, fingerprint
 from .commit import derived_rows
-from .execute import SequenceInputs, TaskResult
+from ..runtime.log import describe_writes
+from .execute import SequenceInputs, TaskResult, log_task
 from .plan import TaskSpec, fresh_output_prefix, current_outputs, plan
 from .report import RunReport, record
 from .sink import OutputSink
+
+log = logging.getLogger(__name__)
 
 
 def run_aggregate(store, transform: AggregateTransform, params: Mapping[str, Any], *,
@@ -57,12 +61,21 @@ def run_aggregate(store, transform: AggregateTransform, params: Mapping[str, Any
     group = store.begin_prefix(agg_prefix, {"step": step, "fingerprint": agg_fp,
                                             "params": dict(params), "code_version": __version__})
     try:
-        summaries, overall = transform.compute_all(store, inputs, sinks, group, params)
+        log.info("%s: %d sequence(s), %d frame(s), in process", step, len(tasks),
+                 sum(len(spec.frames) for spec in tasks))
+        summaries, overall = transform.compute_all(store, inputs, sinks, group, params,
+                                                   progress=progress)
         for sink in sinks:
             sink.finish()
         store.finish_prefix(group)
         results = [TaskResult(spec.sequence_id, agg_fp, spec.output_prefix, DONE,
-                              summary=summary) for spec, summary in zip(tasks, summaries)]
+                              summary=summary, reads=list(source.read),
+                              writes=dict(sink.written))
+                   for spec, summary, source, sink in zip(tasks, summaries, inputs, sinks)]
+        for result in results:
+            log_task(result, step)
+        log.info("%s: wrote %s", step, describe_writes(
+            agg_prefix, {name: array.nbytes for name, array in group.arrays()}))
         status, error = DONE, ""
     except D3dfacsError as exc:
         results, overall, status, error = [], {}, FAILED, str(exc)

@@ -234,7 +234,8 @@ class AggregateTransform(Transform):
     """
 
     def compute_all(self, store, inputs: list, outputs: list, aggregate_group,
-                    params: Mapping[str, Any]) -> tuple[list[dict], dict]:
+                    params: Mapping[str, Any], progress: bool = False
+                    ) -> tuple[list[dict], dict]:
         """Compute the selection.
 
         Parameters
@@ -242,6 +243,9 @@ class AggregateTransform(Transform):
         inputs, outputs : lists of SequenceInputs and OutputSink, one per sequence
         aggregate_group : zarr.Group
             Where the selection-wide outputs go.
+        progress : bool
+            Draw progress bars (:func:`d3dfacs.runtime.progress.progress_bar`):
+            a selection-wide step is one task, and minutes long on a corpus.
 
         Returns
         -------

@@ -26,6 +26,7 @@ from ..model.au_basis import learn_au_displacements
 from ..model.build import build_model
 from ..model.storage import load_model, save_model
 from ..model.texture import texture_region, texture_size, uv_texture_samples
+from ..runtime.progress import progress_bar
 from ..geometry.pca import concatenated_blocks
 from ..model.api import open_model  # noqa: F401 (re-exported: its old home)
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
@@ -104,7 +105,7 @@ class BuildModel(AggregateTransform):
             return (procrustes_step(params["method"]), global_step(params["method"]))
         return (procrustes_step(params["method"]),)
 
-    def compute_all(self, store, inputs, outputs, group, params):
+    def compute_all(self, store, inputs, outputs, group, params, progress=False):
         step = procrustes_step(params["method"])
         shapes = [i.array(step, "vertices_mm") for i in inputs]
         colours, texture_shape = _texture_sources(inputs, params)
@@ -117,9 +118,12 @@ class BuildModel(AggregateTransform):
             n_texture_components=params["n_components"] or None,
             variance_kept=None if params["n_components"] else params["variance_kept"],
             name=params["name"], texture_shape=texture_shape,
-            provenance={"store_fingerprints": [i.spec.fingerprint for i in inputs]})
+            provenance={"store_fingerprints": [i.spec.fingerprint for i in inputs]},
+            progress=progress)
         summaries, trajectories = [], []
-        for source, sink, shape_array, colour_array in zip(inputs, outputs, shapes, colours):
+        for source, sink, shape_array, colour_array in progress_bar(
+                f"build_model {params['name']}: parameterise", unit="seq", enabled=progress,
+                iterable=list(zip(inputs, outputs, shapes, colours))):
             b_shape = model.project(np.asarray(shape_array[...], np.float32))
             trajectories.append(b_shape)
             sink.create("b_shape", b_shape.shape)[...] = b_shape

@@ -7,6 +7,7 @@ recorded in the result, never raised, so one bad sequence does not stop a run.
 """
 from __future__ import annotations
 
+import logging
 import os
 import time
 import traceback
@@ -16,9 +17,12 @@ import numpy as np
 
 from ..errors import D3dfacsError, StoreError
 from ..names import DONE, FAILED
+from ..runtime.log import describe_reads, describe_writes
 from ..runtime.pool import one_thread_per_worker
 from .plan import TaskSpec
 from .sink import OutputSink
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -30,6 +34,10 @@ class TaskResult:
     error: str = ""
     summary: dict = field(default_factory=dict)
     seconds: float = 0.0
+    #: Array paths the task read (``PREFIX/NAME``), in first-read order.
+    reads: list = field(default_factory=list)
+    #: Arrays it wrote under ``output_prefix``: name -> decoded bytes.
+    writes: dict = field(default_factory=dict)
 
 
 def _open_input(store, prefix: str, name: str):
@@ -51,6 +59,8 @@ class SequenceInputs:
         self.spec = spec
         self.sequence = spec.sequence
         self.frames = np.asarray(spec.frames, dtype=np.int32)
+        #: ``PREFIX/NAME`` of every array opened, for the INFO log of the task.
+        self.read: list[str] = []
 
     def array(self, step: str, name: str):
         """The array ``name`` of input ``step`` for this sequence: stored, or
@@ -59,7 +69,11 @@ class SequenceInputs:
             prefix = self.spec.input_prefixes[step]
         except KeyError:
             raise D3dfacsError(f"{self.spec.transform} did not declare input {step!r}") from None
-        return _open_input(self._store, prefix, name)
+        array = _open_input(self._store, prefix, name)
+        path = f"{prefix.rstrip('/')}/{name}"
+        if path not in self.read:
+            self.read.append(path)
+        return array
 
     def has(self, step: str, name: str) -> bool:
         prefix = self.spec.input_prefixes.get(step)
@@ -78,6 +92,7 @@ def execute_task(spec: TaskSpec) -> TaskResult:
     from .registry import get_transform
 
     started = time.perf_counter()
+    inputs = sink = None
     one_thread_per_worker()  # also on a Dask worker, which has no initializer
     # A testing aid for fault tests (kill a run mid-way): a pause per task.
     time.sleep(float(os.environ.get("D3DFACS_TASK_DELAY_S", "0") or 0))
@@ -85,7 +100,8 @@ def execute_task(spec: TaskSpec) -> TaskResult:
         store = Store.open(spec.store_url, storage_options=spec.storage_options, mode="r+")
         transform = get_transform(spec.transform)
         sink = OutputSink(store, transform, spec)
-        summary = transform.compute(SequenceInputs(store, spec), sink, spec.params) or {}
+        inputs = SequenceInputs(store, spec)
+        summary = transform.compute(inputs, sink, spec.params) or {}
         missing = [o.name for o in transform.writes if o.name not in sink.created]
         if missing:
             raise D3dfacsError(f"{spec.transform} did not write {missing}")
@@ -97,4 +113,21 @@ def execute_task(spec: TaskSpec) -> TaskResult:
         status, summary = FAILED, {}
         error = f"{type(exc).__name__}: {exc}\n" + traceback.format_exc(limit=4)
     return TaskResult(spec.sequence_id, spec.fingerprint, spec.output_prefix, status,
-                      error, summary, time.perf_counter() - started)
+                      error, summary, time.perf_counter() - started,
+                      reads=list(inputs.read) if inputs else [],
+                      writes=dict(sink.written) if sink else {})
+
+
+def log_task(result: TaskResult, step: str) -> None:
+    """INFO: what one sequence's task read and wrote (logged by the
+    coordinator: a spawned worker has no logging set up)."""
+    if not log.isEnabledFor(logging.INFO):
+        return
+    if result.status == DONE:
+        log.info("%s %s: read %s; wrote %s in %.2f s", step, result.sequence_id,
+                 describe_reads(result.reads),
+                 describe_writes(result.output_prefix, result.writes), result.seconds)
+    else:
+        log.info("%s %s: read %s; failed in %.2f s: %s", step, result.sequence_id,
+                 describe_reads(result.reads), result.seconds,
+                 result.error.splitlines()[0] if result.error else "")

@@ -7,12 +7,16 @@ pool is :func:`d3dfacs.runtime.pool.run_tasks`. Every executor yields
 """
 from __future__ import annotations
 
+import logging
+
 from ..names import PROCRUSTES, RASTERISE, REGISTER_GLOBAL, SAMPLE_MESHES, STEP2_METHODS
 from ..runtime.parallel import Choice, FrameCost, choose_for_frames
 from ..runtime.pool import run_tasks
 from .base import RAW_STEP, Transform
-from .execute import execute_task
+from .execute import execute_task, log_task
 from .plan import TaskSpec
+
+log = logging.getLogger(__name__)
 
 #: Measured core-seconds per frame at the paper's size (1024x1280 UV, ~30K
 #: vertices; issue 15's table, main before it), for the executor choice. A
@@ -51,20 +55,36 @@ def choose_executor(store, transform: Transform, tasks: list[TaskSpec], executor
                     workers: int | None) -> Choice:
     """In process or a process pool for these tasks (:mod:`d3dfacs.runtime.parallel`)."""
     if executor == "serial":
-        return Choice(False, 1, "--serial")
-    if not tasks:
-        return Choice(False, 1, "nothing to compute")
-    return choose_for_frames([len(spec.frames) for spec in tasks],
-                             _frame_megapixels(store, tasks), frame_cost(transform.name), workers)
+        choice = Choice(False, 1, "--serial")
+    elif not tasks:
+        choice = Choice(False, 1, "nothing to compute")
+    else:
+        choice = choose_for_frames([len(spec.frames) for spec in tasks],
+                                   _frame_megapixels(store, tasks), frame_cost(transform.name),
+                                   workers)
+    log.info("%s: %d sequence(s), %d frame(s) to compute, %s", transform.name, len(tasks),
+             sum(len(spec.frames) for spec in tasks), choice.describe())
+    return choice
 
 
 def executor_iter(tasks: list[TaskSpec], choice: Choice, scheduler: str | None,
                   dask_local: int | None):
-    """Yield TaskResults as tasks finish, on the chosen executor."""
-    if scheduler or dask_local:
-        yield from _dask_iter(tasks, scheduler, dask_local)
-    else:
-        yield from run_tasks(execute_task, tasks, choice)
+    """Yield TaskResults as tasks finish, on the chosen executor; each is
+    logged (INFO) here, in the coordinator, with what it read and wrote."""
+    steps = {spec.sequence_id: _step_name(spec) for spec in tasks}
+    results = (_dask_iter(tasks, scheduler, dask_local) if scheduler or dask_local
+               else run_tasks(execute_task, tasks, choice))
+    try:
+        for result in results:
+            log_task(result, steps.get(result.sequence_id, ""))
+            yield result
+    finally:
+        results.close()  # a consumer that stops early stops the pool now
+
+
+def _step_name(spec: TaskSpec) -> str:
+    from .registry import get_transform
+    return get_transform(spec.transform).step_name(spec.params)
 
 
 def _dask_iter(tasks, scheduler, dask_local):

@@ -12,10 +12,27 @@ import numpy as np
 
 from ..geometry.pca import concatenated_blocks
 from ..geometry.procrustes import remove_pose, robust_procrustes
+from ..runtime.progress import progress_bar
 from ..store.codecs import default_compressor
 from .base import (AggregateTransform, OutputSpec, Param, frame_block_chunks, frame_blocks,
                    whole_array_chunks)
 from ..names import DEFAULT_METHOD, STEP2_METHODS as METHODS, meshes_step, procrustes_step
+
+
+def _gpa_reads_bound(n_blocks: int, max_iter: int, reweight_iter: int = 2) -> int:
+    """Most blocks :func:`robust_procrustes` reads: per GPA up to ``max_iter``
+    passes, a final one and a first block; per reweighting a residual pass."""
+    fits = 1 + reweight_iter
+    return n_blocks * (fits * (max_iter + 1) + reweight_iter) + fits
+
+
+def _counting(blocks, bar):
+    """``blocks`` (a block reader) that counts each block read on ``bar``."""
+    def read():
+        for block in blocks():
+            bar.update(1)
+            yield block
+    return read
 
 
 class Procrustes(AggregateTransform):
@@ -25,14 +42,22 @@ class Procrustes(AggregateTransform):
     def input_steps(self, params):
         return (meshes_step(params["method"]),)
 
-    def compute_all(self, store, inputs, outputs, group, params):
+    def compute_all(self, store, inputs, outputs, group, params, progress=False):
         step = meshes_step(params["method"])
         meshes = [i.array(step, "vertices_mm") for i in inputs]
-        gpa, weights = robust_procrustes(concatenated_blocks(meshes), scaling=params["scaling"],
-                                         max_iter=params["max_iter"],
-                                         rigid_fraction=params["rigid_fraction"])
+        blocks = concatenated_blocks(meshes)
+        # The passes until convergence are not known ahead: the bar counts to
+        # the most there can be, and ends at the blocks actually read.
+        with progress_bar("procrustes: fit", unit="block", enabled=progress,
+                          total=_gpa_reads_bound(blocks.n_blocks, params["max_iter"])) as bar:
+            gpa, weights = robust_procrustes(_counting(blocks, bar), scaling=params["scaling"],
+                                             max_iter=params["max_iter"],
+                                             rigid_fraction=params["rigid_fraction"])
+            bar.total = bar.n
         summaries, start = [], 0
-        for source, sink, array in zip(inputs, outputs, meshes):
+        for source, sink, array in progress_bar("procrustes: write", unit="seq",
+                                                enabled=progress,
+                                                iterable=list(zip(inputs, outputs, meshes))):
             n = array.shape[0]
             poses = gpa.poses[start:start + n]
             aligned = sink.create("vertices_mm", array.shape)

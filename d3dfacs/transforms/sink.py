@@ -6,6 +6,8 @@ prefix is marked complete only when every declared output is written.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from .. import __version__
 from ..geometry.image3d import fixed_point_view
 from ..store.codecs import with_checksum
@@ -35,6 +37,8 @@ class OutputSink:
         self._spec = spec
         self._group = None
         self.created: list[str] = []
+        #: name -> decoded bytes of each array created (for the INFO log).
+        self.written: dict[str, int] = {}
 
     def _begin(self):
         if self._group is None:
@@ -65,6 +69,7 @@ class OutputSink:
         array = self._begin().create_array(name, shape=tuple(int(s) for s in shape),
                                            overwrite=True, **kwargs)
         self.created.append(name)
+        self.written[name] = int(np.prod(array.shape, dtype=np.int64)) * array.dtype.itemsize
         return fixed_point_view(array)
 
     def finish(self) -> None:
