@@ -142,7 +142,8 @@ def test_procrustes_and_build_model_report_progress_and_io(model_copy):
         assert re.search(rf"procrustes_lk {re.escape(sequence_id)}: read "
                          rf"{re.escape(meshes[sequence_id])} \(vertices_mm.*wrote "
                          rf"{re.escape(written)} \(vertices_mm", done.stderr), sequence_id
-    assert f"procrustes_lk: wrote {aggregate['array_path'].iloc[0]} (mean_mm" in done.stderr
+    assert f"procrustes_lk: wrote {aggregate['array_path'].iloc[0]} (mean_mm, vertex_weight: " \
+        in done.stderr
 
     done = _cli("run", model_copy, "build_model", "--param", "method=lk", "--force", "-v")
     derived = Store.open(model_copy).table("derived")

@@ -75,7 +75,7 @@ def run_aggregate(store, transform: AggregateTransform, params: Mapping[str, Any
         for result in results:
             log_task(result, step)
         log.info("%s: wrote %s", step, describe_writes(
-            agg_prefix, {name: array.nbytes for name, array in group.arrays()}))
+            agg_prefix, {name: array.nbytes for name, array in sorted(group.arrays())}))
         status, error = DONE, ""
     except D3dfacsError as exc:
         results, overall, status, error = [], {}, FAILED, str(exc)
