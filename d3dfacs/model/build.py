@@ -105,7 +105,8 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
     trained = trained_on_frame(trained_on)
     common = dict(method=method, block_size=block_size, seed=seed,
                   max_components=max_components, variance_kept=variance_kept)
-    shape_pca = _pca(f"build_model {name}: shape PCA", shape_blocks, n_components, common, progress)
+    shape_pca = _pca(f"build_model {name}: shape PCA", shape_blocks, n_components, common,
+                     progress)
     if shape_pca.mean.shape[0] != 3 * uv_grid.shape[0]:
         raise ParameterError(f"shape blocks have {shape_pca.mean.shape[0]} values per frame "
                              f"but uv_grid has {uv_grid.shape[0]} vertices")
@@ -115,8 +116,8 @@ def build_model(shape_blocks, texture_blocks, faces: np.ndarray, uv_grid: np.nda
     texture = None
     texture_pca = None
     if texture_blocks is not None:
-        texture_pca = _pca(f"build_model {name}: texture PCA", texture_blocks, n_texture_components, common,
-                           progress)
+        texture_pca = _pca(f"build_model {name}: texture PCA", texture_blocks,
+                           n_texture_components, common, progress)
         if texture_pca.n_samples != shape_pca.n_samples:
             raise ParameterError(f"{texture_pca.n_samples} texture samples but "
                                  f"{shape_pca.n_samples} meshes")

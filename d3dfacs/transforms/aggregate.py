@@ -18,9 +18,9 @@ import pandas as pd
 from .. import __version__
 from ..errors import D3dfacsError
 from ..names import DONE, FAILED
+from ..runtime.log import describe_writes
 from .base import AGGREGATE_ID, AggregateTransform, fingerprint
 from .commit import derived_rows
-from ..runtime.log import describe_writes
 from .execute import SequenceInputs, TaskResult, log_task
 from .plan import TaskSpec, fresh_output_prefix, current_outputs, plan
 from .report import RunReport, record
