@@ -46,12 +46,8 @@ def configure_logging(verbose: int) -> None:
     DEBUG records stay hidden.
     """
     import sys
-    root = logging.getLogger()
-    if not root.handlers:
-        handler = BarSafeHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter(FORMAT))
-        root.addHandler(handler)
-        root.setLevel(logging.WARNING)
+    logging.basicConfig(level=logging.WARNING, format=FORMAT,
+                        handlers=[BarSafeHandler(sys.stderr)])
     logging.getLogger(ROOT).setLevel(verbosity_level(verbose))
 
 
