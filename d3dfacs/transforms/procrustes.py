@@ -48,8 +48,10 @@ class Procrustes(AggregateTransform):
         blocks = concatenated_blocks(meshes)
         # The passes until convergence are not known ahead: the bar counts to
         # the most there can be, and ends at the blocks actually read.
+        n_blocks = getattr(blocks, "n_blocks", None)
         with progress_bar("procrustes: fit", unit="block", enabled=progress,
-                          total=_gpa_reads_bound(blocks.n_blocks, params["max_iter"])) as bar:
+                          total=None if n_blocks is None else
+                          _gpa_reads_bound(n_blocks, params["max_iter"])) as bar:
             gpa, weights = robust_procrustes(_counting(blocks, bar), scaling=params["scaling"],
                                              max_iter=params["max_iter"],
                                              rigid_fraction=params["rigid_fraction"])
