@@ -20,12 +20,23 @@ from d3dfacs.testing import (LK_MODEL_CHAIN, PIPELINE_CORPUS, PIPELINE_STEPS, RE
 SLOW_FIXTURES = {"pipeline_corpus", "pipeline_store", "s3", "cluster", "browser"}
 
 
+#: Session stores that take minutes to build: every test that needs one runs
+#: on the same pytest-xdist worker, so each is built once per run.
+PIPELINE_FIXTURES = {"pipeline_corpus", "pipeline_store"}
+
+
 def pytest_collection_modifyitems(config, items):
     """Mark every test that needs a :data:`SLOW_FIXTURES` fixture ``slow``, so
-    that ``pytest -m "not slow"`` (the fast tier) never builds one."""
+    that ``pytest -m "not slow"`` (the fast tier) never builds one; and give
+    each test its pytest-xdist group (``--dist loadgroup``, pyproject's
+    addopts): the pipeline stores' tests one group, every other test its
+    module's, so that module fixtures are built once, on one worker."""
     for item in items:
-        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+        names = set(getattr(item, "fixturenames", ()))
+        if SLOW_FIXTURES & names:
             item.add_marker(pytest.mark.slow)
+        group = "pipeline" if PIPELINE_FIXTURES & names else item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session")
