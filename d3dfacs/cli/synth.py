@@ -13,6 +13,7 @@ EXAMPLES = """
   d3dfacs synth /tmp/paper --preset paper --subjects Joe,Eva --max-sequences 5
   d3dfacs synth /tmp/flame --preset small --format flame-ply
   d3dfacs synth /tmp/t2p --preset table2 --difficulty paper   # as hard as real captures
+  d3dfacs synth /tmp/pose --preset small --session-pose-deg 10 # sessions 10 deg apart
 """
 
 
@@ -46,6 +47,10 @@ def configure(parser) -> None:
     parser.add_argument("--difficulty", default="easy", metavar="{easy,paper,hard}",
                         help="physical mechanisms of real captures: easy (default, fast "
                              "unit-test corpus), paper (calibrated to D3DFACS) or hard")
+    parser.add_argument("--session-pose-deg", type=float, default=None, metavar="DEG",
+                        help="turn each of a subject's sequences after its first by exactly "
+                             "DEG degrees (about the neck, mostly yaw) against the first; "
+                             "default: each sequence's own random pose")
     parser.add_argument("--format", default="obj", choices=["obj", "flame-ply"],
                         help="raw OBJ+BMP (default) or the FLAME-registered PLY layout")
     parser.add_argument("--no-groundtruth", action="store_true",
@@ -65,7 +70,8 @@ def run(args) -> int:
         sequences=args.max_sequences, n_frames=args.frames, n_vertices=args.vertices,
         resolution=args.resolution, progress=not args.quiet,
         with_groundtruth=not args.no_groundtruth, format=args.format, workers=args.workers,
-        difficulty=args.difficulty, overwrite=args.overwrite)
+        difficulty=args.difficulty, session_pose_deg=args.session_pose_deg,
+        overwrite=args.overwrite)
     print(f"wrote {manifest.root} ({args.preset}, seed {args.seed}, {args.format}, "
           f"difficulty {args.difficulty})")
     print(manifest.summary().to_string(index=False))

@@ -27,12 +27,18 @@ documented with its parameters and source in ``schemas/raw_corpus.md``
 - **annotation**: the 3 annotated frames are chosen as an annotator would
   (the neutral first frame, the coded peak, one frame of the onset).
 
+At every level ``session_pose_deg`` (default None: each sequence's own
+random pose offset) fixes the head rotation between a subject's sessions
+(sequences) instead; see :mod:`d3dfacs.synth.sequence`.
+
 ``hard`` uses the same mechanisms with larger head motion, more onset
 spread, stronger speculars and seam, and more blinks.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+
+import numpy as np
 
 from ..errors import ParameterError
 
@@ -69,6 +75,11 @@ class Difficulty:
         Head-motion amplitude (see :func:`~.sequence.head_motion`).
     annotator_frames : bool
         Annotate neutral, peak and one onset frame (else first, middle, last).
+    session_pose_deg : float or None
+        Rotation (degrees, about the neck, mostly yaw) of each of a
+        subject's sequences after its first against that first one, at
+        their first frames (:func:`~.sequence.session_rotation`); None
+        keeps each sequence's own random pose offset.
     """
 
     name: str
@@ -86,13 +97,24 @@ class Difficulty:
     rotation_deg: float = 2.0
     translation_mm: float = 2.0
     annotator_frames: bool = False
+    session_pose_deg: float | None = None
+
+    def __post_init__(self):
+        angle = self.session_pose_deg
+        if angle is not None and not (np.isfinite(angle) and 0.0 <= angle <= 180.0):
+            raise ParameterError(f"synth: session_pose_deg must be in [0, 180] degrees, "
+                                 f"not {angle!r}")
 
     @property
     def is_easy(self) -> bool:
         return self.name == "easy"
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The fields; ``session_pose_deg`` only when set (earlier manifests stay the same)."""
+        out = asdict(self)
+        if out["session_pose_deg"] is None:
+            del out["session_pose_deg"]
+        return out
 
 
 _PAPER = dict(per_au_timing=True, onset_lag_s=0.12, rise_median_s=0.55, rise_log_sd=0.35,

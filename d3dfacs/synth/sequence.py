@@ -5,6 +5,26 @@ sequences were cut "from onset to peak"; we keep a short neutral lead-in
 and part of the offset so that both the neutral reference frame and the
 peak exist). The coded peak frame is where the summed activation is
 largest.
+
+**Head pose between sessions** (``Difficulty.session_pose_deg``). Each
+sequence is its own capture, and a subject's captures are spread over a
+recording of "between 2 and 7 hours per participant", seated in front of a
+fixed 3dMD rig with a mirror (the paper, Section 2.2): between captures the
+subject re-settles, so the head sits in a different posture relative to the
+cameras. By default every sequence draws its own random pose offset
+(``rotation_deg``, :func:`head_motion`), so two sessions differ by an
+uncontrolled angle. With ``session_pose_deg`` set, every sequence of a
+subject after its first starts (first frame) at the subject's first
+sequence's first-frame pose turned by a fixed rotation of exactly that
+angle (:func:`session_rotation`, pivoting about the neck like
+:func:`head_motion`), and keeps its own small motion relative to its first
+frame (:func:`rebase_session`); the subject's first sequence is unchanged.
+The axis is random but mostly vertical: a head *turn* (yaw), assumed the
+dominant difference because the paper does not report it and a seated
+subject facing a mirror keeps the eyes level (little roll) and re-settles
+the chin less than the turn of the head (the neck's largest range of
+motion is axial rotation). The angle itself is a swept parameter, not a
+measured value (the paper reports none).
 """
 from __future__ import annotations
 
@@ -102,6 +122,13 @@ def smooth_wander(rng: np.random.Generator, n_frames: int, amplitude: float,
     return amplitude * out / np.sqrt(n_components)
 
 
+#: The pivot of head rotations (mm, head frame): behind and below the face.
+NECK_PIVOT_MM = np.array([0.0, -90.0, -40.0])
+#: Spread of a session rotation's axis away from the vertical (yaw) axis:
+#: the x and z components of the unnormalised axis are ``N(0, 0.25)``.
+SESSION_AXIS_SPREAD = 0.25
+
+
 def head_motion(rng: np.random.Generator, n_frames: int, rotation_deg: float = 2.0,
                 translation_mm: float = 2.0) -> np.ndarray:
     """Small smooth rigid head motion, ``(n_frames, 4, 4)``.
@@ -114,11 +141,54 @@ def head_motion(rng: np.random.Generator, n_frames: int, rotation_deg: float = 2
     shift = np.stack([smooth_wander(rng, n_frames, translation_mm) for _ in range(3)], axis=1)
     shift += rng.normal(0.0, translation_mm, size=3)
     rot = Rotation.from_euler("yxz", angles, degrees=True).as_matrix()
-    pivot = np.array([0.0, -90.0, -40.0])
+    pivot = NECK_PIVOT_MM
     pose = np.tile(np.eye(4), (n_frames, 1, 1))
     pose[:, :3, :3] = rot
     pose[:, :3, 3] = pivot - np.einsum("nij,j->ni", rot, pivot) + shift
     return pose
+
+
+def about_neck(rot: np.ndarray) -> np.ndarray:
+    """The rigid pose ``(4, 4)`` rotating by ``rot`` (3, 3) about :data:`NECK_PIVOT_MM`."""
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = NECK_PIVOT_MM - rot @ NECK_PIVOT_MM
+    return pose
+
+
+def session_rotation(rng: np.random.Generator, angle_deg: float) -> np.ndarray:
+    """One session's head turn against the first session: ``(4, 4)``, about the neck.
+
+    The rotation angle is exactly ``angle_deg``; the axis is random but
+    mostly vertical (yaw, a head turn; :data:`SESSION_AXIS_SPREAD`), the
+    sign random.
+    """
+    axis = np.array([SESSION_AXIS_SPREAD * rng.standard_normal(), 1.0,
+                     SESSION_AXIS_SPREAD * rng.standard_normal()])
+    axis *= rng.choice([-1.0, 1.0]) / np.linalg.norm(axis)
+    rot = Rotation.from_rotvec(np.deg2rad(float(angle_deg)) * axis).as_matrix()
+    return about_neck(rot)
+
+
+def rebase_session(pose: np.ndarray, base: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """A sequence's head motion restarted from ``extra @ base`` at its first frame.
+
+    Parameters
+    ----------
+    pose : (n, 4, 4) float
+        The sequence's own head motion; its motion relative to its first
+        frame (``pose[t] @ inv(pose[0])``) is kept.
+    base : (4, 4) float
+        The first frame's pose of the subject's first sequence.
+    extra : (4, 4) float
+        The session's rotation (:func:`session_rotation`).
+
+    Returns
+    -------
+    (n, 4, 4) float64, with ``out[0] @ inv(base) == extra``.
+    """
+    pose = np.asarray(pose, np.float64)
+    return pose @ np.linalg.inv(pose[0]) @ extra @ base
 
 
 def lighting(rng: np.random.Generator, n_frames: int) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,7 @@ import functools
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -25,7 +25,8 @@ from .face import LANDMARK_NAMES, make_subject
 from .frame import render_frame, write_frame_files
 from .presets import DEMOGRAPHICS, EXPERTS, Preset, get_preset
 from .difficulty import Difficulty, get_difficulty
-from .sequence import SequencePlan, plan_performance, plan_sequence
+from .sequence import (SequencePlan, plan_performance, plan_sequence, rebase_session,
+                       session_rotation)
 from .naming import draw_codes, folder_numbers, frame_stem, sequence_seed, stable_key  # noqa: F401
 from .texture import albedo_resolution_mm, make_albedo
 
@@ -184,6 +185,36 @@ def plan_for(seed: int, subject: str, folder: str, codes: str | None, preset: Pr
     return peak_codes, plan, laterality
 
 
+def _angle(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"synth: session_pose_deg must be a number of degrees, "
+                             f"not {value!r}") from None
+
+
+def with_session_poses(jobs: list, seed: int, angle_deg: float) -> list:
+    """Jobs whose sequences after each subject's first are turned by ``angle_deg``.
+
+    ``jobs`` are ``(subject, folder, codes, plan, laterality)`` in corpus
+    order; the first sequence of each subject keeps its head motion and
+    its first frame's pose is the base of the others
+    (:func:`~.sequence.rebase_session`); each other sequence's rotation
+    axis comes from its own seeded stream.
+    """
+    base, out = {}, []
+    for subject, folder, codes, plan_s, laterality in jobs:
+        if subject not in base:
+            base[subject] = plan_s.head_pose[0]
+        else:
+            rng = np.random.default_rng(sequence_seed(seed, subject, folder, 7000))
+            pose = rebase_session(plan_s.head_pose, base[subject],
+                                  session_rotation(rng, angle_deg))
+            plan_s = replace(plan_s, head_pose=pose)
+        out.append((subject, folder, codes, plan_s, laterality))
+    return out
+
+
 def _check_overrides(n_frames, n_vertices, resolution):
     if n_vertices is not None and int(n_vertices) < 200:
         raise ParameterError(f"synth: n_vertices must be at least 200, not {n_vertices}")
@@ -201,6 +232,7 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
                     resolution: tuple[int, int] | None = None, progress: bool = True,
                     with_groundtruth: bool = True, format: str = "obj",
                     workers: int | None = 1, difficulty: "str | Difficulty" = "easy",
+                    session_pose_deg: float | None = None,
                     overwrite: bool = False) -> CorpusManifest:
     """Write a synthetic D3DFACS-format corpus.
 
@@ -245,6 +277,11 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
         (:mod:`d3dfacs.synth.difficulty`, ``schemas/raw_corpus.md``):
         ``easy`` (default) is the fast corpus of the unit tests, ``paper``
         is calibrated to the real captures, ``hard`` exaggerates them.
+    session_pose_deg : float, optional
+        Overrides the difficulty's ``session_pose_deg``: each of a
+        subject's sequences after its first starts turned by exactly this
+        angle (degrees, about the neck, mostly yaw) against the first one's
+        first frame (:mod:`d3dfacs.synth.sequence`).
     overwrite : bool
         Replace an earlier corpus at ``out_dir``.
 
@@ -256,6 +293,8 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
         raise ParameterError(f"synth: format must be 'obj' or 'flame-ply', not {format!r}")
     _check_overrides(n_frames, n_vertices, resolution)
     level = get_difficulty(difficulty)
+    if session_pose_deg is not None:
+        level = replace(level, session_pose_deg=_angle(session_pose_deg))
     spec = get_preset(preset)
     seed = int(seed)
     plan = _resolve_plan(spec, seed, subjects, sequences)
@@ -266,6 +305,8 @@ def generate_corpus(out_dir: str | os.PathLike, preset: "str | Preset" = "tiny",
     Path(out_dir).absolute().parent.mkdir(parents=True, exist_ok=True)
     root = check_out(out_dir, overwrite=overwrite, option="synth OUT")
     jobs = [(s, f) + plan_for(seed, s, f, c, spec, n_frames, level) for s, f, c in plan]
+    if level.session_pose_deg is not None:
+        jobs = with_session_poses(jobs, seed, level.session_pose_deg)
     overrides = dict(subjects=subjects if subjects is None or isinstance(
                          subjects, (int, np.integer)) else list(subjects),
                      sequences=sequences if sequences is None or isinstance(
