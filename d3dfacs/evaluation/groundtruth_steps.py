@@ -15,8 +15,12 @@ point on the shared reference face, :mod:`d3dfacs.synth.correspondence`):
   with ``C`` the *canonical* images when s is the template's subject
   (within subject: the same face, exact) and the *anatomical* images
   otherwise (cross subject: distance on the reference face). Reported
-  inside and outside the template's landmark hull, at neutral frames and
-  at all (sampled) frames; the template's own sequence is left out.
+  inside and outside the template's landmark hull, and per feature region
+  (:func:`feature_regions`), at neutral frames and at all (sampled) frames;
+  the template's own sequence is left out. Outside the hull the
+  cross-subject truth is the proportional-grid *convention* of
+  :mod:`d3dfacs.synth.correspondence`, not anatomy: errors there measure
+  agreement with that convention.
 - **Step 4** (sampled meshes). Vertex k of the template grid shows the
   template point ``C_T(g_k)``; in frame t the true position of that point
   is where the frame's raw mesh shows it: the point is located on the raw
@@ -60,6 +64,16 @@ from .dense import canonical_image, dense_error_map
 from .sources import frame_canonical_mesh, step_outputs
 
 ANATOMICAL = "groundtruth/anatomical_mm"
+#: The two parts of the template's UV frame split by its landmark hull.
+HULL_PARTS = ("inside", "outside")
+#: Feature regions of the template's UV frame, in label order (:func:`feature_regions`).
+REGIONS = ("brows", "eyes", "nose", "mouth", "cheeks", "jaw")
+#: Dilation of each feature's landmark polygon, as a fraction of the
+#: distance between the eye centres (about 6 mm on a 64 mm face).
+REGION_DILATION = 0.1
+#: Depth of the jaw band below the mouth-corner line, as a fraction of the
+#: eye-line-to-mouth-line distance (about 42 mm: down to the chin).
+JAW_DEPTH = 0.5
 
 
 @dataclass
@@ -74,8 +88,15 @@ class GroundTruthSteps:
         rows = []
         s3 = self.tables.get("step3")
         if s3 is not None and len(s3):
-            for (rel, neutral, region), part in s3.groupby(["relation", "is_neutral", "region"]):
+            hull = s3["region"].isin(HULL_PARTS)
+            for (rel, neutral, region), part in s3[hull].groupby(
+                    ["relation", "is_neutral", "region"]):
                 rows.append({"step": 3, "measure": f"dense {region} hull, "
+                             f"{'neutral' if neutral else 'all'} frames (mm)",
+                             "relation": rel, "value": _weighted(part)})
+            for (rel, neutral, region), part in s3[~hull].groupby(
+                    ["relation", "is_neutral", "region"]):
+                rows.append({"step": 3, "measure": f"dense {region} region, "
                              f"{'neutral' if neutral else 'all'} frames (mm)",
                              "relation": rel, "value": _weighted(part)})
         s4 = self.tables.get("step4")
@@ -229,17 +250,136 @@ def _hull_mask(points: np.ndarray, shape) -> np.ndarray:
     return Delaunay(points).find_simplex(np.column_stack([x.ravel(), y.ravel()])).reshape(shape) >= 0
 
 
+def _group(name: str) -> str | None:
+    """The feature group of a landmark name (:data:`d3dfacs.synth.face.LANDMARK_NAMES`)."""
+    if "brow" in name:
+        return "brows"
+    if "_eye_" in name:
+        return "eyes"
+    if name.startswith("nose_") or name.endswith(("_ala", "_nostril")) or name == "subnasale":
+        return "nose"
+    if "lip" in name or name.startswith("mouth_"):
+        return "mouth"
+    return None
+
+
+def _landmark_groups() -> dict[str, list[np.ndarray]]:
+    """Landmark indices of each feature polygon: brows and eyes one per side."""
+    from ..synth.face import LANDMARK_NAMES
+    out: dict[str, list[np.ndarray]] = {}
+    for region in REGIONS[:4]:
+        names = [n for n in LANDMARK_NAMES if _group(n) == region]
+        sides = ([[n for n in names if n.startswith(side)] for side in ("right_", "left_")]
+                 if region in ("brows", "eyes") else [names])
+        out[region] = [np.array([LANDMARK_NAMES.index(n) for n in side]) for side in sides]
+    return out
+
+
+def _polygon_mask(points: np.ndarray, shape) -> np.ndarray:
+    """Pixels of the convex polygon of ``points`` (x=col, y=row), degenerate ones included."""
+    from skimage.morphology import convex_hull_image
+    seeds = np.zeros(shape, bool)
+    cols = np.clip(np.round(points[:, 0]).astype(int), 0, shape[1] - 1)
+    rows = np.clip(np.round(points[:, 1]).astype(int), 0, shape[0] - 1)
+    seeds[rows, cols] = True
+    return convex_hull_image(seeds) | seeds
+
+
+def feature_regions(landmarks_px: np.ndarray, shape) -> dict[str, np.ndarray]:
+    """Disjoint feature regions of a UV frame from its 47 landmarks.
+
+    Rule:
+
+    1. **brows, eyes, nose, mouth**: the convex polygon of the group's
+       landmarks (each brow and each eye its own polygon; nose: bridge,
+       tip, alae, nostrils, subnasale; mouth: the 16 lip points), dilated
+       by :data:`REGION_DILATION` times the distance ``d`` between the eye
+       centres. A pixel within reach of several features goes to the
+       nearest (Euclidean distance to the polygons; ties in
+       :data:`REGIONS` order).
+    2. **jaw**: the remaining pixels below the line through the two mouth
+       corners ("below" is from the brows toward the mouth), down to
+       :data:`JAW_DEPTH` times the eye-line-to-mouth-line distance below
+       it, and laterally between the two outer eye corners.
+    3. the remaining pixels inside the landmark hull: **brows** above the
+       line through the eye centres (the glabella, where AU 4 draws the
+       brows together), **cheeks** below it (beside the nose, down to the
+       mouth corners).
+
+    So the regions are disjoint and together cover the hull; features and
+    jaw reach outside it (a brow's dilation, the chin), cheeks do not.
+
+    Parameters
+    ----------
+    landmarks_px : (47, 2) float
+        The template's landmarks at its neutral frame, x = column, y = row.
+    shape : (rows, cols)
+
+    Returns
+    -------
+    dict region -> (rows, cols) bool mask, in :data:`REGIONS` order.
+    """
+    from scipy.ndimage import distance_transform_edt
+    from ..synth.face import LANDMARK_NAMES
+    points = np.asarray(landmarks_px, np.float64)
+    groups = _landmark_groups()
+    eyes = [points[i].mean(axis=0) for i in groups["eyes"]]
+    reach = REGION_DILATION * float(np.linalg.norm(eyes[0] - eyes[1]))
+    distance = np.stack([np.min([distance_transform_edt(~_polygon_mask(points[i], shape))
+                                 for i in groups[r]], axis=0) for r in REGIONS[:4]])
+    nearest = distance.argmin(axis=0)
+    labels = np.where(distance.min(axis=0) <= reach, nearest, -1)
+    index = {n: i for i, n in enumerate(LANDMARK_NAMES)}
+    corners = points[[index["mouth_corner_right"], index["mouth_corner_left"]]]
+    outer = points[[index["right_eye_outer_corner"], index["left_eye_outer_corner"]]]
+    down = points[np.concatenate(groups["mouth"])].mean(0) - points[
+        np.concatenate(groups["brows"])].mean(0)
+    down /= np.linalg.norm(down)
+    y, x = np.mgrid[0:shape[0], 0:shape[1]]
+    pixels = np.stack([x, y], axis=-1).astype(np.float64)
+    depth = (pixels - corners.mean(0)) @ down          # distance below the mouth line
+    across = (pixels - corners.mean(0)) @ np.array([-down[1], down[0]])
+    span = np.sort((outer - corners.mean(0)) @ np.array([-down[1], down[0]]))
+    eye_to_mouth = float((corners.mean(0) - outer.mean(0)) @ down)
+    jaw = (depth > 0) & (depth <= JAW_DEPTH * eye_to_mouth) & (across >= span[0]) & (
+        across <= span[1])
+    labels = np.where((labels < 0) & jaw, REGIONS.index("jaw"), labels)
+    hull = _hull_mask(points, shape)
+    above_eyes = (pixels - np.mean(eyes, axis=0)) @ down < 0
+    rest = (labels < 0) & hull
+    labels = np.where(rest & above_eyes, REGIONS.index("brows"), labels)
+    labels = np.where(rest & ~above_eyes, REGIONS.index("cheeks"), labels)
+    return {name: labels == k for k, name in enumerate(REGIONS)}
+
+
+def region_rows(error: np.ndarray, parts: Mapping[str, np.ndarray]) -> list[dict]:
+    """``region, n_pixels, mean_mm`` of an error map over each named mask (finite pixels)."""
+    rows = []
+    for region, where in parts.items():
+        values = error[where & np.isfinite(error)]
+        rows.append({"region": region, "n_pixels": int(values.size),
+                     "mean_mm": float(values.mean()) if values.size else np.nan})
+    return rows
+
+
 def _frames(n: int, neutral: int, frame_step: int) -> list[int]:
     return sorted(set(range(0, n, frame_step)) | {neutral})
 
 
 def step3_table(store, sequences: pd.DataFrame, method: str, template: str,
                 truths: Mapping[str, _Truth], *, frame_step: int = 4) -> pd.DataFrame:
-    """Step 3 dense error per (sequence, frame, hull region); see the module docstring."""
+    """Step 3 dense error per (sequence, frame, region); see the module docstring.
+
+    ``region`` is ``inside`` / ``outside`` the template's landmark hull (a
+    partition of the frame) or one of :data:`REGIONS` (a partition of the
+    hull, reaching outside it; :func:`feature_regions`).
+    """
     prefixes = step_outputs(store, global_step(method))
     tpl = truths[template]
     t_neutral = int(store.open_array(f"{prefixes[template]}/neutral_index")[0])
-    hull = _hull_mask(tpl.raw["groundtruth/landmarks_px"][t_neutral], tpl.shape)
+    landmarks = tpl.raw["groundtruth/landmarks_px"][t_neutral]
+    hull = _hull_mask(landmarks, tpl.shape)
+    parts = {"inside": hull, "outside": ~hull, **feature_regions(landmarks, tpl.shape)}
     rows = []
     for row in sequences.to_dict("records"):
         sid = row["sequence_id"]
@@ -255,13 +395,10 @@ def step3_table(store, sequences: pd.DataFrame, method: str, template: str,
         for index in _frames(warps.shape[0], neutral, frame_step):
             frame_mm, frame_mask = truth.image(index, not within)
             error = dense_error_map(ref_mm, ref_mask, frame_mm, frame_mask, warps[index])
-            for region, where in (("inside", hull), ("outside", ~hull)):
-                values = error[where & np.isfinite(error)]
+            for part in region_rows(error, parts):
                 rows.append({"sequence_id": sid, "subject": row["subject"],
                              "relation": "within" if within else "cross",
-                             "frame_index": index, "is_neutral": index == neutral,
-                             "region": region, "n_pixels": int(values.size),
-                             "mean_mm": float(values.mean()) if values.size else np.nan})
+                             "frame_index": index, "is_neutral": index == neutral, **part})
     return pd.DataFrame(rows, columns=["sequence_id", "subject", "relation", "frame_index",
                                        "is_neutral", "region", "n_pixels", "mean_mm"])
 
@@ -462,7 +599,8 @@ def figure(result: GroundTruthSteps, path: "str | Path", title: str = "") -> str
     s3 = result.tables.get("step3")
     if s3 is not None and len(s3):
         labels, values = [], []
-        for (rel, neutral, region), part in s3.groupby(["relation", "is_neutral", "region"]):
+        for (rel, neutral, region), part in s3[s3["region"].isin(HULL_PARTS)].groupby(
+                ["relation", "is_neutral", "region"]):
             labels.append(f"{rel}\n{'neutral' if neutral else 'all'}\n{region}")
             values.append(_weighted(part))
         axes[0].bar(range(len(values)), values, color="tab:blue")
