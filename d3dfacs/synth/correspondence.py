@@ -22,7 +22,11 @@ So eye corners, mouth corners, the nose and the feature heights of every
 subject land exactly on the reference's; in between, the correspondence is
 the linear interpolation a plastic surgeon's proportional grid would give.
 This is a modelling choice, stated rather than measured: it is the
-correspondence Step 3 is scored against across subjects.
+correspondence Step 3 is scored against across subjects. Outside the
+landmark hull (forehead, temples, jaw line, ears) nothing pins it but the
+grid: there it is a convention, not anatomy, and cross-subject Step 3
+errors there measure agreement with the convention
+(``schemas/registration.md``, "Step 3 against ground truth").
 
 :func:`anatomical_mm` puts ``q`` on the reference face's neutral surface
 (mm): two subjects' points correspond when their ``anatomical_mm`` agree,
