@@ -104,6 +104,9 @@ def test_summary_reports_per_region_means_and_keeps_the_hull_rows(template):
     pd.testing.assert_frame_equal(full.iloc[:len(hull_only)], hull_only)
     per_region = full.iloc[len(hull_only):]
     assert len(per_region) == 2 * len(REGIONS)
+    for relation in ("within", "cross"):
+        named = per_region[per_region["relation"] == relation]["measure"].str.split().str[1]
+        assert list(named) == list(REGIONS)
     for row in per_region.itertuples():
         region = row.measure.split()[1]
         expected = REGIONS.index(region) + (10.0 if row.relation == "cross" else 0.0)

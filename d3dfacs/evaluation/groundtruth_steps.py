@@ -94,11 +94,12 @@ class GroundTruthSteps:
                 rows.append({"step": 3, "measure": f"dense {region} hull, "
                              f"{'neutral' if neutral else 'all'} frames (mm)",
                              "relation": rel, "value": _weighted(part)})
-            for (rel, neutral, region), part in s3[~hull].groupby(
-                    ["relation", "is_neutral", "region"]):
-                rows.append({"step": 3, "measure": f"dense {region} region, "
-                             f"{'neutral' if neutral else 'all'} frames (mm)",
-                             "relation": rel, "value": _weighted(part)})
+            for (rel, neutral), group in s3[~hull].groupby(["relation", "is_neutral"]):
+                for region in [r for r in REGIONS if r in set(group["region"])]:
+                    rows.append({"step": 3, "measure": f"dense {region} region, "
+                                 f"{'neutral' if neutral else 'all'} frames (mm)",
+                                 "relation": rel,
+                                 "value": _weighted(group[group["region"] == region])})
         s4 = self.tables.get("step4")
         if s4 is not None and len(s4):
             for rel, part in s4.groupby("relation"):
