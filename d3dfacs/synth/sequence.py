@@ -24,7 +24,10 @@ dominant difference because the paper does not report it and a seated
 subject facing a mirror keeps the eyes level (little roll) and re-settles
 the chin less than the turn of the head (the neck's largest range of
 motion is axial rotation). The angle itself is a swept parameter, not a
-measured value (the paper reports none).
+measured value (the paper reports none). The ``flame-ply`` layout, whose
+meshes are already registered, keeps only the residual fraction of any head
+pose (:func:`d3dfacs.synth.flame.residual_pose`), so there the angle between
+sessions is not the requested one.
 """
 from __future__ import annotations
 
