@@ -14,8 +14,9 @@ subject re-settles, so the head sits in a different posture relative to the
 cameras. By default every sequence draws its own random pose offset
 (``rotation_deg``, :func:`head_motion`), so two sessions differ by an
 uncontrolled angle. With ``session_pose_deg`` set, every sequence of a
-subject after its first starts (first frame) at the subject's first
-sequence's first-frame pose turned by a fixed rotation of exactly that
+subject after its first (by folder name, the subject's own Step-3
+template) starts (first frame) at the subject's first sequence's
+first-frame pose turned by a fixed rotation of exactly that
 angle (:func:`session_rotation`, pivoting about the neck like
 :func:`head_motion`), and keeps its own small motion relative to its first
 frame (:func:`rebase_session`); the subject's first sequence is unchanged.

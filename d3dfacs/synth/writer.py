@@ -196,20 +196,22 @@ def _angle(value) -> float:
 def with_session_poses(jobs: list, seed: int, angle_deg: float) -> list:
     """Jobs whose sequences after each subject's first are turned by ``angle_deg``.
 
-    ``jobs`` are ``(subject, folder, codes, plan, laterality)`` in corpus
-    order; the first sequence of each subject keeps its head motion and
-    its first frame's pose is the base of the others
-    (:func:`~.sequence.rebase_session`); each other sequence's rotation
-    axis comes from its own seeded stream.
+    ``jobs`` are ``(subject, folder, codes, plan, laterality)``. A subject's
+    first sequence is its first by folder name (as Step 3 picks a subject's
+    own template, :func:`d3dfacs.registration.template.subject_template`):
+    it keeps its head motion and its first frame's pose is the base of the
+    others (:func:`~.sequence.rebase_session`); each other sequence's
+    rotation axis comes from its own seeded stream.
     """
-    base, out = {}, []
+    first = {}
+    for subject, folder, _, plan_s, _ in sorted(jobs, key=lambda job: (job[0], job[1])):
+        first.setdefault(subject, (folder, plan_s.head_pose[0]))
+    out = []
     for subject, folder, codes, plan_s, laterality in jobs:
-        if subject not in base:
-            base[subject] = plan_s.head_pose[0]
-        else:
+        if folder != first[subject][0]:
+            base = first[subject][1]
             rng = np.random.default_rng(sequence_seed(seed, subject, folder, 7000))
-            pose = rebase_session(plan_s.head_pose, base[subject],
-                                  session_rotation(rng, angle_deg))
+            pose = rebase_session(plan_s.head_pose, base, session_rotation(rng, angle_deg))
             plan_s = replace(plan_s, head_pose=pose)
         out.append((subject, folder, codes, plan_s, laterality))
     return out
