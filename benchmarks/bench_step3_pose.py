@@ -15,8 +15,13 @@ bench_step3_pose.md`` and ``.json``) the mean over seeds with the 95% t
 interval (:func:`d3dfacs.evaluation.seeds.mean_ci`), inside and outside the
 template's landmark hull.
 
-    nice -n 10 .venv/bin/python benchmarks/bench_step3_pose.py --seeds 0 1 2 \\
-        --work /tmp/bench-step3-pose
+    nice -n 10 .venv/bin/python benchmarks/bench_step3_pose.py --seeds 0 1 2 3 4 \\
+        --work /tmp/bsp-run
+
+(about 5 min wall, 2.3 min CPU on the 2-core machine, 40 corpora x 3 refines).
+The JSON also holds the per-region rows (brows, eyes, nose, mouth, cheeks,
+jaw; :func:`~d3dfacs.evaluation.groundtruth_steps.feature_regions`) and the
+seconds each ``register_global`` took.
 """
 from __future__ import annotations
 
