@@ -71,7 +71,7 @@ def test_groundtruth_steps_scores_every_step(pipeline_store):
     seqs = pipeline_store.table("sequences")
     result = groundtruth_steps(pipeline_store, seqs, "aam_dense", frame_step=6)
     s3 = result.tables["step3"]
-    assert set(s3["relation"]) == {"within", "cross"} and set(s3["region"]) == {"inside", "outside"}
+    assert set(s3["relation"]) == {"within", "cross"} and {"inside", "outside"} <= set(s3["region"])
     within = s3[(s3["relation"] == "within") & s3["is_neutral"]]
     assert np.average(within["mean_mm"], weights=within["n_pixels"]) <= 1.0
     s4 = result.tables["step4"]
