@@ -1,7 +1,7 @@
 """Benchmark the store's chunk checksums: detection rate and cost.
 
 Run ``nice -n 10 .venv/bin/python benchmarks/bench_checksums.py`` (add
-``--quick`` for smaller arrays and fewer repeats). Two parts:
+``--quick`` for smaller arrays, fewer repeats, 20 flips and 5 swaps). Two parts:
 
 1. **Detection.** A tiny synthetic corpus is ingested and taken through the
    cheapest chain to a model (rasterise, lk, register_global, sample_meshes,
@@ -40,6 +40,10 @@ import zarr
 
 #: The cheapest chain to a model (LK's registration only), as in
 #: ``tests/test_checksums_aggregates.py``.
+
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 MODEL_CHAIN = [("rasterise", {}), ("lk", {}), ("register_global", {"method": "lk"}),
                ("sample_meshes", {"method": "lk"}), ("procrustes", {"method": "lk"}),
                ("build_model", {"method": "lk"})]
@@ -60,7 +64,7 @@ def _kind(chunk: Path) -> str:
     return str(chunk).split("/c/")[0].rsplit("/", 1)[-1]
 
 
-def detection(flips: int, swaps: int, seed: int) -> None:
+def detection(flips: int, swaps: int, seed: int) -> dict:
     from d3dfacs.store.check import check_store
     from d3dfacs.store import Store
     from d3dfacs.testing import build_corpus, build_store
@@ -110,6 +114,13 @@ def detection(flips: int, swaps: int, seed: int) -> None:
             a.write_bytes(data_a)
             b.write_bytes(data_b)
         print(f"swapped chunk pairs: {swapped}/{swaps} detected")
+        summary = [{"trial": "single-bit flips", "detected": total, "trials": flips,
+                    "s per deep check": seconds / flips},
+                   {"trial": "swapped chunk pairs", "detected": swapped, "trials": swaps}]
+        per_kind = [{"array kind": kind, "detected": sum(hits), "trials": len(hits)}
+                    for kind, hits in sorted(found.items())]
+        return {f"detection ({len(chunks)} checksummed chunks of {len(kinds)} array kinds)":
+                summary, "flips per array kind": per_kind}
 
 
 def _photo_like(frames: int, rows: int, cols: int, seed: int = 0) -> np.ndarray:
@@ -137,7 +148,7 @@ def _time_roundtrip(data: np.ndarray, dims, compressors, folder: Path) -> tuple[
     return write_s, read_s
 
 
-def cost(quick: bool, repeats: int) -> None:
+def cost(quick: bool, repeats: int) -> list[dict]:
     import google_crc32c
     from d3dfacs.store import default_compressor
     frames = 4 if quick else 8
@@ -153,6 +164,7 @@ def cost(quick: bool, repeats: int) -> None:
     print(f"\nchecksum cost (best of {repeats} after a warm-up, runs interleaved; local disk)")
     print(f"{'array':44s} {'MB':>7s} {'write s':>9s} {'+crc s':>9s} {'write %':>8s} "
           f"{'read s':>8s} {'+crc s':>8s} {'read %':>7s}")
+    rows = []
     with tempfile.TemporaryDirectory() as folder:
         for label, (data, dims) in cases.items():
             with_crc = default_compressor(data.dtype, dims)
@@ -169,6 +181,9 @@ def cost(quick: bool, repeats: int) -> None:
             w1, r1 = (min(t[i] for t in times["crc"]) for i in (0, 1))
             print(f"{label:44s} {data.nbytes / 1e6:7.1f} {w0:9.3f} {w1:9.3f} "
                   f"{100 * (w1 / w0 - 1):+7.1f}% {r0:8.3f} {r1:8.3f} {100 * (r1 / r0 - 1):+6.1f}%")
+            rows.append({"array": label, "MB": data.nbytes / 1e6, "write s": w0,
+                         "write + crc s": w1, "write %": 100 * (w1 / w0 - 1), "read s": r0,
+                         "read + crc s": r1, "read %": 100 * (r1 / r0 - 1)})
     buffer = np.random.default_rng(2).integers(0, 256, 64 << 20, dtype=np.uint8).tobytes()
     started = time.perf_counter()
     for _ in range(5):
@@ -176,21 +191,35 @@ def cost(quick: bool, repeats: int) -> None:
     rate = 5 * len(buffer) / (time.perf_counter() - started) / 1e9
     print(f"CRC-32C alone ({google_crc32c.implementation} implementation): {rate:.2f} GB/s "
           "over the compressed bytes, i.e. the floor of the added cost")
+    rows.append({"array": f"CRC-32C alone ({google_crc32c.implementation}), GB/s",
+                 "MB": len(buffer) / 1e6, "write s": rate})
+    return rows
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--flips", type=int, default=300)
+    parser.add_argument("--quick", action="store_true",
+                        help="smaller arrays, fewer repeats, 20 flips and 5 swaps (~2 min)")
+    parser.add_argument("--flips", type=int, default=None, help="default 300 (20 with --quick)")
     parser.add_argument("--detection-only", action="store_true",
                         help="skip the cost part")
-    parser.add_argument("--swaps", type=int, default=20)
+    parser.add_argument("--swaps", type=int, default=None, help="default 20 (5 with --quick)")
     parser.add_argument("--seed", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=15)
-    args = parser.parse_args()
-    detection(args.flips, args.swaps, args.seed)
+    add_result_arguments(parser)
+    args = parser.parse_args(argv)
+    flips = args.flips or (20 if args.quick else 300)
+    swaps = args.swaps or (5 if args.quick else 20)
+    command = command_line(__file__, argv)
+    write_result(result_name("checksum_detection", args.quick),
+                 detection(flips, swaps, args.seed), command=command,
+                 meta={"seed": args.seed, "corpus": "2 subjects x (12, 26+25) x 4 frames"},
+                 results_dir=args.results_dir)
     if not args.detection_only:
-        cost(args.quick, 3 if args.quick else args.repeats)
+        repeats = 3 if args.quick else args.repeats
+        write_result(result_name("checksum_cost", args.quick), cost(args.quick, repeats),
+                     command=command, meta={"best of": repeats},
+                     results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ from d3dfacs.evaluation.dense import FULL_WEIGHT, canonical_image, dense_error_m
 from d3dfacs.geometry.image3d import sample_image3d
 from d3dfacs.registration.warp import identity_warp
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def cylinder_mesh(n_vertices: int, shift=(0.0, 0.0), shape=(1024, 1280)):
     rows, cols = shape
@@ -74,6 +76,7 @@ def best_of(func, repeats: int):
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, one repeat")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     sizes = [(256, 320), (512, 640)] if args.quick else [(256, 320), (512, 640), (1024, 1280)]
     repeats = 1 if args.quick else 3
@@ -84,6 +87,7 @@ def main(argv=None) -> None:
           f"(+-4 px at 1024 rows, scaled), best of {repeats}")
     print(f"{'size':>10} {'canonical ms':>13} {'ours ms':>9} {'scipy ms':>9} "
           f"{'ratio':>6} {'mean mm':>8} {'max |ours-scipy| mm':>20}")
+    rows = []
     for shape in sizes:
         mesh = cylinder_mesh(n_vertices, shape=shape)
         t_canonical, (reference_mm, reference_mask) = best_of(
@@ -99,6 +103,15 @@ def main(argv=None) -> None:
         print(f"{shape[0]:>4}x{shape[1]:<5} {1e3 * t_canonical:>13.1f} {1e3 * t_ours:>9.1f} "
               f"{1e3 * t_base:>9.1f} {t_base / t_ours:>5.1f}x {np.nanmean(ours):>8.3f} "
               f"{np.max(np.abs(ours[both] - base[both])):>20.2e}")
+        rows.append({"size": f"{shape[0]}x{shape[1]}", "canonical image ms": 1e3 * t_canonical,
+                     "dense error ours ms": 1e3 * t_ours, "scipy ms": 1e3 * t_base,
+                     "ratio": t_base / t_ours,
+                     "max |ours - scipy| mm": float(np.max(np.abs(ours[both] - base[both])))})
+    write_result(result_name("evaluation_dense_error", args.quick), rows,
+                 command=command_line(__file__, argv),
+                 meta={"vertices": n_vertices, "best of": repeats,
+                       "baseline": "sample_image3d (scipy map_coordinates) + numpy norms"},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ import zarr
 from d3dfacs.io.bmp import write_bmp
 from d3dfacs.io.obj import write_obj
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def face_like_mesh(n_rows: int, n_cols: int, seed: int = 0):
     """A head-like grid surface in cylindrical UV: vertices (mm), uvs, faces.
@@ -221,13 +223,31 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small frames, seconds")
     parser.add_argument("--frames", type=int, default=None, help="frames per sequence")
     parser.add_argument("--skip-codecs", action="store_true")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     n_frames = args.frames or (4 if args.quick else 6)
     print(f"bench_ingest ({'quick' if args.quick else 'paper-size'}), {os.cpu_count()} CPU(s), "
           f"python {sys.version.split()[0]}, zarr {zarr.__version__}")
+    command = command_line(__file__, argv)
+    size = "256x320, 1.8K vertices" if args.quick else "1024x1280, 30K vertices"
     if not args.skip_codecs:
-        print_codec_table(codec_table(args.quick))
-    print_throughput(throughput_table(args.quick, n_frames), args.quick, n_frames)
+        codec_rows = codec_table(args.quick)
+        print_codec_table(codec_rows)
+        write_result(result_name("ingest_codecs", args.quick),
+                     [{"array": r["array"], "codec": r["codec"], "ratio": r["ratio"],
+                       "write MB/s": r["write_MBps"], "read ms/frame": r["read_frame_ms"]}
+                      for r in codec_rows],
+                     command=command, meta={"frames": 4 if args.quick else 8, "size": size},
+                     results_dir=args.results_dir)
+    throughput = throughput_table(args.quick, n_frames)
+    print_throughput(throughput, args.quick, n_frames)
+    write_result(result_name("ingest_throughput", args.quick),
+                 [{"method": r["method"], "seconds": r["seconds"], "frames/s": r["fps"],
+                   "MB/s": r["MBps"], "ratio (frames/s over baseline)": r["ratio"]}
+                  for r in throughput],
+                 command=command, meta={"frames per sequence": n_frames, "size": size,
+                                        "baseline": "trimesh + PIL + np.savez_compressed"},
+                 results_dir=args.results_dir)
     return 0
 
 

@@ -37,6 +37,8 @@ import pandas as pd
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def make_texture_store(url, n_sequences: int, n_frames: int, rows: int, cols: int,
                        seed: int = 0):
@@ -143,14 +145,15 @@ METHODS = [("materialise-store", "zarr-from-array"), ("zarr-from-array", None),
            ("copytree", "zarr-from-array"), ("materialise-npz", "np-savez"), ("np-savez", None)]
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a ~40 MB store")
     parser.add_argument("--sequences", type=int, default=None)
     parser.add_argument("--frames", type=int, default=None)
     parser.add_argument("--size", default=None, help="ROWSxCOLS of a texture")
     parser.add_argument("--one", nargs=3, metavar=("METHOD", "SRC", "OUT"), help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    add_result_arguments(parser)
+    args = parser.parse_args(argv)
     if args.one:
         print(json.dumps(run_one(*args.one)))
         return
@@ -186,6 +189,11 @@ def main() -> None:
                              "peak RSS growth MB": round(r["peak_growth_mb"], 1),
                              "vs baseline": ratio})
         print(pd.DataFrame(rows_out).to_string(index=False))
+    write_result(result_name("materialise", args.quick), rows_out,
+                 command=command_line(__file__, argv),
+                 meta={"sequences": n_sequences, "frames": n_frames, "texture": f"{rows}x{cols} RGB",
+                       "texture MB": round(texture_mb), "on disk MB": round(on_disk)},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ from scipy.linalg import subspace_angles
 from d3dfacs.model.linear import LinearModel
 from d3dfacs.geometry.pca import streaming_pca
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 RANK = 40
 
 
@@ -141,6 +144,7 @@ def main(argv=None):
     parser.add_argument("--incremental-max", type=int, default=None,
                         help="largest frame count for the sklearn IncrementalPCA method")
     parser.add_argument("--workdir", default=None)
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     frames = args.frames or ([500, 2000] if args.quick else [1000, 5000, 20000])
     n_vertices = args.vertices or (3000 if args.quick else 10000)
@@ -157,6 +161,7 @@ def main(argv=None):
     print(header)
     print("-" * len(header))
     last_model, last_frames = None, None
+    build_rows = []
     with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
         for n in frames:
             path = os.path.join(tmp, f"x{n}.zarr")
@@ -174,6 +179,9 @@ def main(argv=None):
                 rel, angle = compare(eig, comps, None if kind == ref_kind else ref, RANK)
                 print(f"{n:>7} {kind:<22} {seconds:>8.2f} {peak:>9.0f} {rel:>11.1e} "
                       f"{angle:>10.3f} {seconds / base:>14.2f}x")
+                build_rows.append({"frames": n, "method": kind, "seconds": seconds,
+                                   "peak MiB": peak, "eig rel err": rel, "max angle deg": angle,
+                                   "time / sklearn": seconds / base})
             print(f"{'':>7} (data {n * d * 4 / 2 ** 20:.0f} MiB as float32)")
             eig, comps = outcomes["streaming randomized"][2:]
             mean = np.asarray(array[:args.block], dtype=np.float64).mean(axis=0)
@@ -182,8 +190,18 @@ def main(argv=None):
     print()
     print(f"# project / reconstruct latency, k = {last_model.n_components}, d = {d}")
     print(f"{'batch':>6} {'project ms/frame':>17} {'reconstruct ms/frame':>21}")
+    latency_rows = []
     for batch, p_ms, r_ms in latency(last_model, last_frames):
         print(f"{batch:>6} {p_ms:>17.3f} {r_ms:>21.3f}")
+        latency_rows.append({"batch": batch, "project ms/frame": p_ms,
+                             "reconstruct ms/frame": r_ms})
+    write_result(result_name("model_build", args.quick),
+                 {"build (peak MiB = peak RSS growth of a fresh process)": build_rows,
+                  "project / reconstruct latency": latency_rows},
+                 command=command_line(__file__, argv),
+                 meta={"coordinates": d, "components": k, "block frames": args.block,
+                       "planted rank": RANK},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ from d3dfacs.store.schema import au_mask
 from d3dfacs.facs import vocabulary
 from d3dfacs.store import Store
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def synthetic_catalogue(n: int, seed: int = 0):
     """``sequences``, ``au_codes`` and ``subjects`` frames with ``n`` sequences."""
@@ -145,16 +147,25 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="519 and 100K rows")
     parser.add_argument("--repeats", type=int, default=7)
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     sizes = (519, 100_000) if args.quick else (519, 1_000_000)
     print(f"bench_query: median of {args.repeats} runs; ratio = baseline ms / method ms")
     print(f"{'rows':>8s}  {'query':30s} {'method':33s} {'ms':>9s} {'ratio':>7s} {'matches':>8s}")
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             for r in run(n, Path(tmp), args.repeats):
+                rows.append({**r, "ratio": r["ratio"] if not np.isnan(r["ratio"]) else None})
                 ratio = "" if np.isnan(r["ratio"]) else f"{r['ratio']:7.1f}"
                 print(f"{r['rows']:>8d}  {r['query']:30s} {r['method']:33s} {r['ms']:9.2f} "
                       f"{ratio:>7s} {r['matches']:>8d}")
+    write_result(result_name("query", args.quick),
+                 [{"rows": r["rows"], "query": r["query"], "method": r["method"], "ms": r["ms"],
+                   "ratio (baseline ms / ms)": r["ratio"], "matches": r["matches"]} for r in rows],
+                 command=command_line(__file__, argv),
+                 meta={"median of": args.repeats, "baseline": "pandas apply(set) over aus"},
+                 results_dir=args.results_dir)
     return 0
 
 

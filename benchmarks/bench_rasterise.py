@@ -32,6 +32,8 @@ from d3dfacs.geometry.image3d import (DEFAULT_ENCODING, check_image3d_range, enc
                                       sample_image3d)
 from d3dfacs.geometry.raster import interpolate, rasterise_faces, rasterise_interpolate, uv_to_px
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def face_mesh(n_rows=150, n_cols=200, *, jitter=0.25, noise_mm=0.0, seed=0):
     """A face-like head surface as a jittered grid in cylindrical UV.
@@ -153,12 +155,15 @@ def bench_rasterisers(mesh, shape, repeats, baseline_repeats):
           f"{len(faces)} faces, coverage {image.coverage:.3f}), one core")
     print(f"{'method':48s} {'ms/frame':>9s} {'x numpy':>8s} {'mask agree':>11s} "
           f"{'max |dxyz| mm':>14s}")
+    table = []
     for name, seconds, (face_index, xyz) in rows:
         both = (face_index >= 0) & image.mask
         agree = np.mean((face_index >= 0) == image.mask)
         diff = float(np.abs(xyz[both] - image.xyz_mm[both]).max()) if both.any() else np.nan
         print(f"{name:48s} {seconds * 1e3:9.1f} {numpy_s / seconds:8.1f} {agree:11.6f} "
               f"{diff:14.2e}")
+        table.append({"method": name, "ms/frame": seconds * 1e3, "x numpy": numpy_s / seconds,
+                      "mask agree": agree, "max |dxyz| mm": diff})
 
     n_frames = 4
     frames = [(vertices, uvs, faces, faces)] * n_frames
@@ -166,6 +171,8 @@ def bench_rasterisers(mesh, shape, repeats, baseline_repeats):
         seconds, _ = timed(lambda: meshes_to_image3d(frames, shape, n_threads=threads), 1)
         print(f"{f'meshes_to_image3d, {n_frames} frames, {threads} thread(s)':48s} "
               f"{seconds / n_frames * 1e3:9.1f} ms/frame")
+        table.append({"method": f"meshes_to_image3d, {n_frames} frames, {threads} thread(s)",
+                      "ms/frame": seconds / n_frames * 1e3})
 
     # Accuracy between vertices: bilinear samples at every vertex's UV.
     sampled, weight = sample_image3d(image.xyz_mm, image.mask, points_px)
@@ -174,7 +181,10 @@ def bench_rasterisers(mesh, shape, repeats, baseline_repeats):
     print(f"bilinear sample at {full.sum()} vertex UVs (all 4 neighbours covered): "
           f"median {np.median(err):.5f} mm, p99 {np.percentile(err, 99):.5f} mm, "
           f"max {err.max():.5f} mm")
-    return image
+    accuracy = [{"vertex UVs (4 neighbours covered)": int(full.sum()),
+                 "median mm": float(np.median(err)), "p99 mm": float(np.percentile(err, 99)),
+                 "max mm": float(err.max())}]
+    return image, table, accuracy
 
 
 def disk_bytes(path):
@@ -191,6 +201,7 @@ def bench_encodings(frames, repeats, label):
           f"raw float32 {raw_mb:.2f} MB/frame; default {DEFAULT_ENCODING}")
     print(f"{'encoding':32s} {'MB/frame':>9s} {'x smaller':>9s} {'write ms':>9s} "
           f"{'read ms':>8s} {'max err mm':>11s}")
+    table = []
     with tempfile.TemporaryDirectory() as tmp:
         def npy():
             for i in range(n_frames):
@@ -200,6 +211,9 @@ def bench_encodings(frames, repeats, label):
                                    for i in range(n_frames)], repeats)
         print(f"{'np.save float32 (baseline)':32s} {raw_mb:9.2f} {1.0:9.2f} "
               f"{write_s / n_frames * 1e3:9.1f} {read_s / n_frames * 1e3:8.1f} {0.0:11.5f}")
+        table.append({"encoding": "np.save float32 (baseline)", "MB/frame": raw_mb,
+                      "x smaller": 1.0, "write ms/frame": write_s / n_frames * 1e3,
+                      "read ms/frame": read_s / n_frames * 1e3, "max err mm": 0.0})
         for name, kwargs in {**encoding_candidates((rows, cols)),
                              **previous_default((rows, cols))}.items():
             path = os.path.join(tmp, name)
@@ -218,6 +232,10 @@ def bench_encodings(frames, repeats, label):
             err = float(np.abs(back - frames).max())
             print(f"{name:32s} {mb:9.2f} {raw_mb / mb:9.2f} {write_s / n_frames * 1e3:9.1f} "
                   f"{read_s / n_frames * 1e3:8.1f} {err:11.5f}")
+            table.append({"encoding": name, "MB/frame": mb, "x smaller": raw_mb / mb,
+                          "write ms/frame": write_s / n_frames * 1e3,
+                          "read ms/frame": read_s / n_frames * 1e3, "max err mm": err})
+    return table
 
 
 def previous_default(shape) -> dict:
@@ -234,21 +252,31 @@ def previous_default(shape) -> dict:
         compressors=[BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)])}
 
 
-def main():
+def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     parser.add_argument("--encodings-only", action="store_true",
                         help="skip the rasteriser comparison (table 1)")
-    args = parser.parse_args()
+    add_result_arguments(parser)
+    args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr")
     if args.quick:
         shape, grid, repeats, base_repeats, n_frames = (256, 320), (38, 50), 3, 1, 2
     else:
         shape, grid, repeats, base_repeats, n_frames = (1024, 1280), (150, 200), 7, 1, 4
+    meta = {"UV map": f"{shape[0]}x{shape[1]}", "mesh grid": f"{grid[0]}x{grid[1]}",
+            "frames (encodings)": n_frames}
     if args.encodings_only:
         image = mesh_to_image3d(*face_mesh(*grid)[:3], None, shape)
     else:
-        image = bench_rasterisers(face_mesh(*grid), shape, repeats, base_repeats)
+        image, table, accuracy = bench_rasterisers(face_mesh(*grid), shape, repeats, base_repeats)
+        write_result(result_name("rasterisers", args.quick),
+                     {"rasterise one frame, one core": table,
+                      "bilinear sampling at vertex UVs": accuracy},
+                     command=command_line(__file__, argv),
+                     meta={**meta, "median of": repeats, "baselines median of": base_repeats},
+                     results_dir=args.results_dir)
+    encodings = {}
 
     for noise_mm in (0.0, 0.1):
         frames = []
@@ -257,8 +285,11 @@ def main():
             frames.append(mesh_to_image3d(mesh[0], mesh[1], mesh[2], None, shape).xyz_mm)
         frames = np.stack(frames)
         check_image3d_range(frames)
-        bench_encodings(frames, 3, f"smooth face mesh, vertex noise {noise_mm} mm, "
-                                   f"coverage {image.coverage:.2f}")
+        label = f"smooth face mesh, vertex noise {noise_mm} mm"
+        encodings[label] = bench_encodings(frames, 3, f"{label}, coverage {image.coverage:.2f}")
+    write_result(result_name("image3d_encodings", args.quick), encodings,
+                 command=command_line(__file__, argv), meta={**meta, "median of": 3},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ from d3dfacs.io.bmp import read_bmp, write_bmp
 from d3dfacs.io.obj import read_obj, write_obj
 from d3dfacs.io.ply import read_ply, write_ply
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def seam_cylinder(rows: int, cols: int, seed: int = 0):
     """A head-sized cylinder grid whose wrap-around column reuses the first
@@ -85,6 +87,7 @@ def compile_times(obj_path: str) -> tuple[float, float]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller OBJ")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     repeats = 5 if args.quick else 21
     slow_repeats = 3 if args.quick else 7
@@ -144,6 +147,17 @@ def main(argv=None) -> int:
     print(f"\nread_obj first call: {cold:.2f} s with a cold numba cache (compile), "
           f"{warm:.3f} s with a warm cache")
     print(f"read_obj vertices and faces equal to trimesh's: {same}")
+    table = []
+    for name, reader, ms, baseline in results:
+        table.append({"file": name or table[-1]["file"], "reader": reader, "median ms": ms,
+                      "speed-up vs baseline": baseline / ms})
+    write_result(result_name("readers", args.quick),
+                 {"readers": table,
+                  "read_obj compile": [{"cold numba cache s": cold, "warm cache s": warm,
+                                        "vertices and faces equal to trimesh's": same}]},
+                 command=command_line(__file__, argv),
+                 meta={"repeats": repeats, "slow repeats": slow_repeats},
+                 results_dir=args.results_dir)
     print("load average during the run: " + " ".join(f"{x:.1f}" for x in os.getloadavg())
           + f" on {os.cpu_count()} cores")
     return 0

@@ -23,6 +23,8 @@ from d3dfacs.registration.track import (track_aam_flow, track_aam_tps, track_lk,
                                         track_lk_tps)
 from d3dfacs.registration.warp import identity_warp, resample, resample_masked
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def timed(fn, repeat=1):
     best = float("inf")
@@ -55,6 +57,7 @@ def bench_trackers(shapes, n_frames):
           f"({n_frames} frames; 6 px peak per 128 rows, 8% gain drift, noise 2)")
     print(f"{'size':>10} {'method':>9} {'ms/frame':>9} {'err face px':>12} "
           f"{'err hull px':>12} {'peak px':>8} {'folds':>6}")
+    table = []
     for shape in shapes:
         seq = planted_sequence(shape, n_frames)
         annotated = {i: seq.landmarks[i] for i in (0, n_frames // 2, n_frames - 1)}
@@ -76,6 +79,11 @@ def bench_trackers(shapes, n_frames):
             print(f"{shape[0]}x{shape[1]:<5} {name:>9} {1000 * seconds / n_frames:9.1f} "
                   f"{error[face].mean():12.3f} {error[hull].mean():12.3f} {peak:8.1f} "
                   f"{int(result.folds.max()):6d}")
+            table.append({"size": f"{shape[0]}x{shape[1]}", "method": name,
+                          "ms/frame": 1000 * seconds / n_frames,
+                          "err face px": error[face].mean(), "err hull px": error[hull].mean(),
+                          "peak motion px": peak, "max folds": int(result.folds.max())})
+    return table
 
 
 def bench_aam_fit(shape, n_frames=10):
@@ -96,12 +104,17 @@ def bench_aam_fit(shape, n_frames=10):
     print(f"fit ms/frame: median {1000 * np.median(times):.1f}, max {1000 * max(times):.1f} "
           f"(target < 100); mean landmark error {np.mean(errors):.3f} px; "
           f"residual evaluations median {int(np.median(iterations))}")
+    return [{"size": f"{shape[0]}x{shape[1]}", "reference pixels": int(aam.sampling.shape[0]),
+             "fit ms/frame median": 1000 * np.median(times), "fit ms/frame max": 1000 * max(times),
+             "mean landmark error px": float(np.mean(errors)),
+             "residual evaluations median": int(np.median(iterations))}]
 
 
 def bench_tps_speed(shapes, counts, skimage_limit):
     print("\n## Dense TPS warp + resample of one RGB frame (ms), ours vs baselines")
     print(f"{'size':>10} {'points':>6} {'ours':>8} {'scipy RBF':>10} {'ratio':>7} "
           f"{'skimage':>9} {'ratio':>7} {'skimage ctrl err px':>19}")
+    table = []
     for shape in shapes:
         image = (np.random.default_rng(0).random(shape + (3,)) * 255).astype(np.uint8)
         rows, cols = shape
@@ -116,6 +129,10 @@ def bench_tps_speed(shapes, counts, skimage_limit):
                 return resample(image, field.reshape(rows, cols, 2).astype(np.float32))
             rbf_s, _ = timed(rbf)
             sk_text = f"{'skipped':>9} {'':>7} {'':>19}"
+            row = {"size": f"{rows}x{cols}", "points": n, "ours ms": 1000 * ours,
+                   "scipy RBFInterpolator ms": 1000 * rbf_s, "scipy ratio": rbf_s / ours,
+                   "skimage TPS + warp ms": "not run", "skimage ratio": None,
+                   "skimage ctrl err px": None}
             if rows * cols * n <= skimage_limit:
                 # skimage's warp wants the map from output to input (x, y).
                 def skimage_run():
@@ -124,14 +141,19 @@ def bench_tps_speed(shapes, counts, skimage_limit):
                 sk_s, (tform, _) = timed(skimage_run)
                 ctrl = np.linalg.norm(tform(src) - dst, axis=1).max()
                 sk_text = f"{1000 * sk_s:9.0f} {sk_s / ours:7.1f} {ctrl:19.4f}"
+                row.update({"skimage TPS + warp ms": 1000 * sk_s, "skimage ratio": sk_s / ours,
+                            "skimage ctrl err px": float(ctrl)})
             print(f"{rows}x{cols:<5} {n:6d} {1000 * ours:8.1f} {1000 * rbf_s:10.0f} "
                   f"{rbf_s / ours:7.1f} {sk_text}")
+            table.append(row)
+    return table
 
 
 def bench_masked_resample(shapes):
     print("\n## Resampling a 3D image with holes (ms per frame; error mm at covered samples)")
     print(f"{'size':>10} {'plain remap':>12} {'masked':>8} {'ratio':>6} {'scipy masked':>13} "
           f"{'ratio':>6} {'plain max err':>14} {'masked max err':>15}")
+    table = []
     for shape in shapes:
         rows, cols = shape
         y, x = np.mgrid[0:rows, 0:cols].astype(np.float32)
@@ -161,12 +183,18 @@ def bench_masked_resample(shapes):
         print(f"{rows}x{cols:<5} {1000 * plain_s:12.1f} {1000 * masked_s:8.1f} "
               f"{masked_s / plain_s:6.2f} {1000 * scipy_s:13.0f} {scipy_s / masked_s:6.1f} "
               f"{plain_err:14.1f} {masked_err:15.2f}")
+        table.append({"size": f"{rows}x{cols}", "plain remap ms": 1000 * plain_s,
+                      "masked ms": 1000 * masked_s, "masked / plain": masked_s / plain_s,
+                      "scipy masked ms": 1000 * scipy_s, "scipy / masked": scipy_s / masked_s,
+                      "plain max err mm": float(plain_err), "masked max err mm": float(masked_err)})
+    return table
 
 
 def bench_tps_error(shapes, counts):
     print("\n## TPS grid approximation error vs the exact spline (px), default grid step")
     print(f"{'size':>10} {'points':>6} {'step':>4} {'max':>8} {'p99':>8} "
           f"{'ctrl: field vs exact':>21} {'ctrl: lookup - dst':>19}")
+    table = []
     for shape in shapes:
         rows, cols = shape
         rng = np.random.default_rng(1)
@@ -187,11 +215,17 @@ def bench_tps_error(shapes, counts):
             ctrl = np.linalg.norm(lookup - dst, axis=1).max()
             print(f"{rows}x{cols:<5} {n:6d} {default_grid_step(shape):4d} {error.max():8.4f} "
                   f"{np.percentile(error, 99):8.4f} {at_ctrl:21.5f} {ctrl:19.4f}")
+            table.append({"size": f"{rows}x{cols}", "points": n, "step": default_grid_step(shape),
+                          "max px": float(error.max()), "p99 px": float(np.percentile(error, 99)),
+                          "field at ctrl-adjacent px vs exact": float(at_ctrl),
+                          "bilinear lookup at ctrl - target": float(ctrl)})
+    return table
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="reduced set (about 1 minute)")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     cv2.setNumThreads(2)
     if args.quick:
@@ -199,11 +233,20 @@ def main(argv=None):
     else:
         shapes, frames, counts, sk_limit = [(512, 640), (1024, 1280)], 10, [47, 500], 512 * 640 * 500
     print(f"# bench_registration ({'quick' if args.quick else 'full'})")
-    bench_aam_fit((512, 640))
-    bench_tps_error([(128, 160), (256, 320)] + shapes, counts)
-    bench_tps_speed(shapes, counts, sk_limit)
-    bench_masked_resample(shapes)
-    bench_trackers(shapes, frames)
+    command = command_line(__file__, argv)
+
+    def write(name, rows, **meta):
+        write_result(result_name(name, args.quick), rows, command=command, meta=meta,
+                     results_dir=args.results_dir)
+
+    write("aam_fit", bench_aam_fit((512, 640)), frames=10, annotated=3)
+    write("tps_error", bench_tps_error([(128, 160), (256, 320)] + shapes, counts),
+          targets="smooth bump field 6 px per 128 rows + 0.1 px noise", pixels="200k random")
+    write("tps_speed", bench_tps_speed(shapes, counts, sk_limit),
+          ours="best of 3", baselines="one run", skimage_limit_pixels_x_points=sk_limit)
+    write("masked_resample", bench_masked_resample(shapes), ours="best of 3")
+    write("trackers", bench_trackers(shapes, frames), frames=frames,
+          sequence="planted, 6 px peak per 128 rows, 8% gain drift, noise 2")
 
 
 if __name__ == "__main__":

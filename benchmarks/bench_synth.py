@@ -25,6 +25,9 @@ import time
 
 import numpy as np
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 SIZES = {"tiny": (2000, (128, 160)), "small": (10000, (512, 640)), "paper": (30000, (1024, 1280))}
 WEIGHTS = {12: 0.8, 25: 0.6, 26: 0.5, 1: 0.4}
 
@@ -78,6 +81,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1 repeat, tiny and small only")
     parser.add_argument("--repeats", type=int, default=3)
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     sizes = ["tiny", "small"] if args.quick else list(SIZES)
     repeats = 1 if args.quick else args.repeats
@@ -87,6 +91,10 @@ def main(argv=None) -> None:
     with pd.option_context("display.float_format", "{:.3f}".format, "display.width", 200):
         print(f"one synthetic frame, median of {repeats} (AUs {WEIGHTS})")
         print(table.to_string())
+    write_result(result_name("synth", args.quick), rows, command=command_line(__file__, argv),
+                 meta={"median of": repeats, "AUs": str(WEIGHTS),
+                       "baseline": "trimesh OBJ export + PIL BMP save"},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":
