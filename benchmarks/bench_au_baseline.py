@@ -43,6 +43,9 @@ from d3dfacs.evaluation.seeds import mean_ci, paired_p
 from d3dfacs.splits import make_splits
 from d3dfacs.store import Store
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 FEATURES = (DEMO_FEATURES, COMPARISON_FEATURES, "model:default@neutral",
             "landmarks:aam_dense@neutral", "groundtruth-landmarks@neutral")
 STEPS = ("rasterise", "aam_tps", "aam_dense", "register_global", "sample_meshes", "procrustes",
@@ -100,6 +103,7 @@ def main(argv=None):
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--features", default=",".join(FEATURES))
     parser.add_argument("--components", default="cv,all")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     out = Path(args.out)
     store = prepare(out, args.frames, args.seed, args.workers) if args.prepare else \
@@ -131,12 +135,21 @@ def main(argv=None):
              "", "| features | components | mean F1 [95% t over folds] | mean AUC | "
              "per-fold mean F1 | p vs first (paired over folds) |", "|---|---|---|---|---|---|"]
     reference = folds[(sources[0], rules[0])]
+    rows = []
     for (source, rule), table in tables.items():
         m, lo, hi = mean_ci(folds[(source, rule)].to_numpy())
         p = paired_p(folds[(source, rule)].to_numpy(), reference.to_numpy())
         lines.append(f"| {source} | {rule} | {table.at['mean', 'f1']:.3f} [{lo:.3f}, {hi:.3f}] | "
                      f"{table.at['mean', 'auc']:.3f} | "
                      + ", ".join(f"{v:.3f}" for v in folds[(source, rule)]) + f" | {p:.3f} |")
+        rows.append({"features": source, "components": str(rule),
+                     "mean F1 [95% t over folds]": f"{table.at['mean', 'f1']:.3f} [{lo:.3f}, {hi:.3f}]",
+                     "mean AUC": table.at["mean", "auc"],
+                     "per-fold mean F1": ", ".join(f"{v:.3f}" for v in folds[(source, rule)]),
+                     "p vs first (paired over folds)": p})
+    rows.append({"features": "chance (all positive)", "components": "-",
+                 "mean F1 [95% t over folds]": f"{first.at['mean', 'f1_chance']:.3f}",
+                 "mean AUC": 0.5})
     lines.append(f"| chance (all positive) | - | {first.at['mean', 'f1_chance']:.3f} | 0.500 | - | - |")
     per_au = pd.DataFrame({f"{s} [{r}]": t["f1"] for (s, r), t in tables.items()})
     per_au["chance"] = first["f1_chance"]
@@ -145,6 +158,12 @@ def main(argv=None):
               markdown_table(per_au)]
     text = "\n".join(lines)
     (out / "au_baseline.md").write_text(text + "\n")
+    write_result("au_baseline", {"mean over AUs": rows,
+                                 "per-AU F1 (mean over the folds with test positives)":
+                                 per_au.reset_index()},
+                 command=command_line(__file__, argv), results_dir=args.results_dir,
+                 meta={"protocol": protocol, "frames": "apex:2", "rows": len(labels),
+                       "AUs": len(first) - 1, "corpus frames": args.frames, "seed": args.seed})
     print(text)
 
 

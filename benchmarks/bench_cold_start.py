@@ -32,6 +32,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -100,6 +103,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--baseline-ref", default=None,
                         help="also measure this git ref (e.g. b7216d3, before issue 15)")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     rows = {}
     with tempfile.TemporaryDirectory(prefix="d3dfacs-cold-") as tmp:
@@ -117,6 +121,15 @@ def main(argv=None) -> int:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
                                 str(tree)], check=False)
     _print(rows, args.baseline_ref)
+    table = [{"install": name, "compile wall s": r["compile"],
+              "first run wall s": r["first"]["wall"],
+              **{f"first {c} s": r["first"][c] for c in COMMANDS},
+              "first CPU s": r["first"]["cpu"], "second run wall s": r["second"]["wall"],
+              "second CPU s": r["second"]["cpu"]} for name, r in rows.items()]
+    write_result("cold_start", table, command=command_line(__file__, argv),
+                 results_dir=args.results_dir,
+                 meta={"job": "synth --preset tiny; ingest; run rasterise",
+                       "kernel cache": "empty XDG_CACHE_HOME per row"})
     return 0
 
 

@@ -23,6 +23,8 @@ from d3dfacs.evaluation.seeds import mean_ci
 from d3dfacs.store import Store
 from d3dfacs.transforms import run
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def one_store(url: str, method: str, refine: str, frame_step: int) -> pd.DataFrame:
     store = Store.open(url, mode="r+")
@@ -43,6 +45,7 @@ def main(argv=None):
     parser.add_argument("--method", default="aam_dense")
     parser.add_argument("--frame-step", type=int, default=4)
     parser.add_argument("--csv", default=None, help="also write the per-store rows here")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     rows = pd.concat([one_store(url, args.method, refine, args.frame_step)
                       for refine in ("none", "dense") for url in args.stores], ignore_index=True)
@@ -51,6 +54,7 @@ def main(argv=None):
     print(f"# Steps 3-6 of {args.method} vs ground truth, {len(args.stores)} stores "
           "(mean [95% CI] over stores)\n")
     print("| step | measure | relation | refine=none | refine=dense |\n|---|---|---|---|---|")
+    table = []
     for (step, measure, relation), part in rows.groupby(["step", "measure", "relation"],
                                                         sort=False):
         cells = []
@@ -58,6 +62,12 @@ def main(argv=None):
             m, lo, hi = mean_ci(part[part["refine"] == refine]["value"])
             cells.append(f"{m:.3f} [{lo:.3f}, {hi:.3f}]")
         print(f"| {step} | {measure} | {relation} | {cells[0]} | {cells[1]} |")
+        table.append({"step": step, "measure": measure, "relation": relation,
+                      "refine=none": cells[0], "refine=dense": cells[1]})
+    write_result("groundtruth_steps", table, command=command_line(__file__, argv),
+                 meta={"method": args.method, "stores": len(args.stores),
+                       "frame step": args.frame_step, "interval": "mean [95% t] over stores"},
+                 results_dir=args.results_dir)
 
 
 if __name__ == "__main__":

@@ -60,6 +60,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from _results import add_result_arguments, command_line, markdown_table, result_name, write_result
+
+
 REPO = Path(__file__).resolve().parents[1]
 FULL_CORPUS_FRAMES = 47_000   # 519 sequences x ~90 frames
 TABLE2_SUBJECT_SEQUENCES = 8  # sequences per subject in the table2 preset
@@ -327,20 +330,20 @@ def _print(rows: list[dict], header: str) -> None:
               f"{_fmt(row.get('mb_per_frame_ratio'), 2):>7}{flag}")
 
 
-def _markdown(rows: list[dict]) -> str:
-    """The README's "Scaling out" sizing table, from the new layout's figures."""
-    lines = ["| step | stored MB per frame | full corpus | s/frame per worker | "
-             "frames/hour/worker | worker-hours, 47K frames |", "|---|---|---|---|---|---|"]
+def _sizing(rows: list[dict]) -> list[dict]:
+    """The "Scaling out" sizing table (``docs/scaling.md``), from the new layout's figures."""
+    table = []
     for row in rows:
         if row["step"].startswith("peak RSS"):
             continue
         mb, s = row.get("mb_per_frame_new"), row.get("core_s_per_frame_new")
-        corpus = f"{mb * FULL_CORPUS_FRAMES / 1e3:,.0f} GB" if mb is not None else ""
-        rate = f"{3600 / s:,.0f}" if s else ""
-        hours = f"{s * FULL_CORPUS_FRAMES / 3600:.1f}" if s else ""
-        lines.append(f"| {row['step']} | {_fmt(mb, 2) if mb is not None else ''} | {corpus} | "
-                     f"{_fmt(s, 2) if s is not None else ''} | {rate} | {hours} |")
-    return "\n".join(lines)
+        table.append({
+            "step": row["step"], "stored MB per frame": _fmt(mb, 2) if mb is not None else "",
+            "full corpus": f"{mb * FULL_CORPUS_FRAMES / 1e3:,.0f} GB" if mb is not None else "",
+            "s/frame per worker": _fmt(s, 2) if s is not None else "",
+            "frames/hour/worker": f"{3600 / s:,.0f}" if s else "",
+            "worker-hours, 47K frames": f"{s * FULL_CORPUS_FRAMES / 3600:.1f}" if s else ""})
+    return table
 
 
 def orchestrate(args) -> int:
@@ -385,7 +388,15 @@ def orchestrate(args) -> int:
         print(f"wrote {args.csv}")
     if args.markdown:
         print()
-        print(_markdown(rows))
+        print(markdown_table(_sizing(rows)))
+    layout = [{key: row.get(key) for key in _COLUMNS} for row in rows]
+    frames = f"{args.sequences} sequence(s) x {args.frames} frames"
+    write_result(result_name(f"pipeline_{args.frames}frames", args.quick),
+                 {f"per step, full corpus = {FULL_CORPUS_FRAMES} frames": _sizing(rows),
+                  "this checkout (new) beside the baseline (old), same run": layout},
+                 command=command_line(__file__), results_dir=args.results_dir,
+                 meta={"corpus": frames, "UV map": args.resolution, "vertices": args.vertices,
+                       "baseline": "none" if args.no_baseline else args.baseline_ref})
     if not args.workdir and not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     return 0
@@ -397,6 +408,9 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=4, help="frames per sequence (default 4)")
     parser.add_argument("--resolution", default="1024x1280", help="UV map ROWSxCOLS (paper size)")
     parser.add_argument("--vertices", type=int, default=30000, help="vertices per mesh (~30K)")
+    parser.add_argument("--quick", action="store_true",
+                        help="1 sequence x 3 frames at 256x320, 4000 vertices, no baseline")
+    add_result_arguments(parser)
     parser.add_argument("--baseline-ref", default="b7216d3",
                         help="git ref of the previous layout (default b7216d3, main before issue 15)")
     parser.add_argument("--no-baseline", action="store_true", help="measure this checkout only")
@@ -411,6 +425,9 @@ def main() -> int:
     parser.add_argument("--work", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.quick:
+        args.sequences, args.frames, args.resolution, args.vertices = 1, 3, "256x320", 4000
+        args.no_baseline = True
     return driver(args) if args.driver else orchestrate(args)
 
 

@@ -46,6 +46,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 REPO = Path(__file__).resolve().parents[1]
 STEP = "rasterise"
 
@@ -167,7 +170,12 @@ def main() -> int:
     parser.add_argument("--workdir", help="kept; default a temporary folder, removed")
     parser.add_argument("--driver", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
+    parser.add_argument("--quick", action="store_true",
+                        help="without --store: 1 sequence x 3 frames, 1 timed run per layout")
+    add_result_arguments(parser)
     args = parser.parse_args()
+    if args.quick:
+        args.sequences, args.frames, args.repeats = 1, 3, 1
     if args.driver:
         return driver(args)
     sys.path.insert(0, str(REPO))  # this checkout's d3dfacs compares the stores
@@ -195,6 +203,14 @@ def main() -> int:
           f"{rows[1]['min'] / rows[0]['min']:7.3f} {rows[1]['mb'] / rows[0]['mb']:9.3f}")
     print("stored values: " + ("identical (image3d int16 codes, mask, face counts, coverage)"
                                if not differ else "DIFFER: " + ", ".join(differ)))
+    ratio = {"layout": "ratio new/old", "median": rows[1]["median"] / rows[0]["median"],
+             "min": rows[1]["min"] / rows[0]["min"], "mb": rows[1]["mb"] / rows[0]["mb"]}
+    write_result(result_name("rasterise_step", args.quick),
+                 [{"layout": r["layout"], "core-s/frame median": r["median"],
+                   "core-s/frame min": r["min"], "MB/frame": r["mb"]} for r in rows + [ratio]],
+                 command=command_line(__file__), results_dir=args.results_dir,
+                 meta={"frames": new["frames"], "timed runs per layout": args.repeats,
+                       "stored values": "identical" if not differ else "DIFFER: " + ", ".join(differ)})
     return 1 if differ else 0
 
 

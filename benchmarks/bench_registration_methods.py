@@ -12,7 +12,7 @@ against every other method, and the time per frame of each method.
         --seeds 0,1,2 --rows 256 --frames 24 --out bench-methods
 
 Reduced frames / resolution keep it within the 2-core machine's budget; the
-figures in ``schemas/registration.md`` say which were used.
+figures in ``docs/registration.md`` say which were used.
 """
 from __future__ import annotations
 
@@ -28,6 +28,9 @@ from d3dfacs.ingest.ingest_raw import ingest
 from d3dfacs.store import Store
 from d3dfacs.synth import generate_corpus
 from d3dfacs.transforms import run
+
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 METHODS = ("lk", "lk_tps", "aam_tps", "aam_flow", "aam_dense")
 
@@ -159,6 +162,31 @@ def report(root: Path, args, values: pd.DataFrame, times) -> str:
     return text
 
 
+def write_results(args, values: pd.DataFrame, times, timing, argv) -> None:
+    """``registration_methods``: per row and method the mean [95% CI] over seeds
+    with aam_dense's paired p-values, the mean over rows, and the times."""
+    summary = summarise(values)
+    overall = values.groupby(["seed", "method"])[["landmark_px_1024", "mean_mm"]].mean()
+    means = []
+    for method, part in overall.groupby(level="method"):
+        lm, dn = mean_ci(part["landmark_px_1024"]), mean_ci(part["mean_mm"])
+        means.append({"method": method, "landmark px@1024": lm[0], "landmark CI low": lm[1],
+                      "landmark CI high": lm[2], "dense mm": dn[0], "dense CI low": dn[1],
+                      "dense CI high": dn[2]})
+    tables = {"per Table-2 row, mean over seeds [95% t interval]": summary,
+              "mean over rows (per seed, then over seeds)": means}
+    if times is not None and len(times):
+        tables["time per frame (s, this machine, incl. writing)"] = (
+            times.groupby("method", as_index=False)["s_per_frame"].mean())
+    if timing is not None:
+        tables["paper-size time per frame"] = timing
+    write_result(result_name("registration_methods", args.quick), tables,
+                 command=command_line(__file__, argv), results_dir=args.results_dir,
+                 meta={"preset": "table2", "difficulty": args.difficulty, "seeds": args.seeds,
+                       "UV map": f"{args.rows}x{args.rows * 5 // 4}", "frames": args.frames,
+                       "vertices": args.vertices, "frame step": args.frame_step})
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -174,7 +202,12 @@ def main(argv=None):
     parser.add_argument("--timing-frames", type=int, default=8)
     parser.add_argument("--report-only", action="store_true",
                         help="rebuild summary.md from OUT's per_seed.csv and timing CSVs")
+    parser.add_argument("--quick", action="store_true",
+                        help="seeds 0,1, 128 rows, 12 frames, 2000 vertices, no paper-size timing")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.rows, args.frames, args.vertices, args.timing_rows = "0,1", 128, 12, 2000, 0
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     if args.report_only:
@@ -185,6 +218,8 @@ def main(argv=None):
             text += _timing_lines(pd.read_csv(root / "timing.csv"), args)
         (root / "summary.md").write_text("\n".join(text) + "\n")
         print("\n".join(text))
+        timing = pd.read_csv(root / "timing.csv") if (root / "timing.csv").exists() else None
+        write_results(args, values, times, timing, argv)
         return
     per_seed, times = [], []
     for seed in [int(s) for s in args.seeds.split(",")]:
@@ -198,12 +233,14 @@ def main(argv=None):
     times = pd.concat(times, ignore_index=True)
     times.to_csv(root / "times.csv", index=False)
     text = report(root, args, values, times)
+    timing = None
     if args.timing_rows:
         timing = paper_size_timing(root, args.timing_rows, args.timing_frames)
         timing.to_csv(root / "timing.csv", index=False)
         text += _timing_lines(timing, args)
     (root / "summary.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))
+    write_results(args, values, times, timing, argv)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,9 @@ from d3dfacs.store import Store
 from d3dfacs.synth import generate_corpus
 from d3dfacs.transforms import run
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
+
 STEPS = ("rasterise", "lk", "lk_tps", "aam_tps", "aam_flow", "aam_dense")
 ABLATION_STEPS = ("rasterise", "lk", "lk_tps", "aam_tps")
 
@@ -107,7 +110,7 @@ def ordering_count(tables: dict) -> tuple[int, int, int]:
     return int(len(below)), int(below["significant"].sum()), int(len(pair))
 
 
-def run_ablation(args, out: Path) -> int:
+def run_ablation(args, out: Path, argv=None) -> int:
     """One seed per mechanism variant: medians over the 8 rows (px@1024)."""
     from d3dfacs.evaluation import evaluate
     rows = []
@@ -139,7 +142,16 @@ def run_ablation(args, out: Path) -> int:
     print("\n## Ablation: median over the 8 Table-2 rows (px@1024), one seed each")
     print(table.to_string(index=False, float_format="%.2f"))
     table.to_csv(out / "ablation.csv", index=False)
+    write_result(result_name("table2_ablation", args.quick), table,
+                 command=command_line(__file__, argv), meta=_meta(args, seeds="0"),
+                 results_dir=args.results_dir)
     return 0
+
+
+def _meta(args, **extra) -> dict:
+    return {"preset": "table2", "difficulty": args.difficulty,
+            "UV map": f"{args.resolution[0]}x{args.resolution[1]}", "frames": args.frames,
+            "vertices": args.vertices, "frame step": args.frame_step, **extra}
 
 
 def main(argv=None) -> int:
@@ -157,11 +169,17 @@ def main(argv=None) -> int:
                         help="one seed per mechanism variant instead (see above)")
     parser.add_argument("--variants", default=None,
                         help="with --ablate: comma-separated variants (default all)")
+    parser.add_argument("--quick", action="store_true",
+                        help="2 seeds, 128x160, 12 frames, 2000 vertices, dense error every 3rd")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.resolution, args.frames, args.vertices, args.frame_step = (
+            2, "128x160", 12, 2000, 3)
     args.resolution = tuple(int(v) for v in args.resolution.lower().split("x"))
     out = Path(args.out)
     if args.ablate:
-        return run_ablation(args, out)
+        return run_ablation(args, out, argv)
     started = time.perf_counter()
     timings: dict = {}
     print(f"# bench_table2: table2 preset, difficulty {args.difficulty}, {args.seeds} seeds, "
@@ -203,6 +221,22 @@ def main(argv=None) -> int:
     table.to_csv(out / "table2_bench.csv", index=False)
     cal.to_csv(out / "calibration.csv", index=False)
     pd.DataFrame([timings]).to_csv(out / "timings.csv", index=False)
+    headline = [{"measure": r.measure, "method": LABELS.get(r.method, r.method),
+                 "mean [95% CI] over seeds": ci_text(r.mean, r.ci_low, r.ci_high, 3)}
+                for r in head.itertuples(index=False)]
+    write_result(result_name("table2", args.quick),
+                 {"Table 2: mean landmark error px@1024, mean [95% CI] over seeds "
+                  "(annotated frames excluded)": table,
+                  "calibration (median over the 8 rows vs the paper's median)":
+                  cal[["method", "median_ours_px", "median_paper_px", "ratio",
+                       "within_half_to_double"]],
+                  "order": [{"AAM-TPS < LK rows": below, "significant (paired t, p < 0.05)":
+                             significant, "rows": n_rows}],
+                  "headline": headline,
+                  "difficulty per row (mean over seeds, px@1024)": difficulty,
+                  "time (s)": [timings]},
+                 command=command_line(__file__, argv), meta=_meta(args, seeds=args.seeds),
+                 results_dir=args.results_dir)
     print(f"CSV: {out / 'table2_bench.csv'}, {out / 'calibration.csv'}, "
           f"{out / 'report'}/*.csv; report {result.report_path}")
     return 0

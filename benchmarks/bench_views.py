@@ -53,6 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def _cpu() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
@@ -160,7 +162,12 @@ def main(argv=None) -> None:
     parser.add_argument("--methods", default="lk,lk_tps,aam_tps,aam_flow,aam_dense")
     parser.add_argument("--difficulty", default="paper")
     parser.add_argument("--workdir", help="keep the corpus and store here (default: a temp dir)")
+    parser.add_argument("--quick", action="store_true",
+                        help="3 frames per sequence, methods lk and aam_dense")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.methods = 3, "lk,aam_dense"
     import cv2
     cv2.setNumThreads(1)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-views-"))
@@ -186,6 +193,7 @@ def main(argv=None) -> None:
           f"{'cache':>6} {'3 views ms':>10} {'cache ms':>9} {'ratio':>6} {'texture':>8} "
           f"{'image3d':>8} {'mask':>6} {'warp':>6} {'cached tex':>10} {'open ms':>9} "
           f"{'max warp err px':>15}")
+    table = []
     steps = [(m, m, {}) for m in args.methods.split(",")]
     steps.append(("register_global", "global_aam_dense", {"method": "aam_dense"}))
     for transform, step, params in steps:
@@ -206,15 +214,30 @@ def main(argv=None) -> None:
               f"{ms:10.1f} {cms:9.1f} {ms / cms:6.2f} {alone[0]:8.1f} {alone[1]:8.1f} "
               f"{alone[2]:6.1f} {alone[3]:6.1f} {cached[0]:10.1f} {opening:9.1f} "
               f"{error:15.4f}", flush=True)
-    _decode_ms(store, prefixes)
-    _view_stages(store, prefixes)
-    _chunk_reads(store, prefixes)
-    _image3d_layouts(store, prefixes)
-    _residual_codecs(store, url, [m for m in args.methods.split(",")])
-    _mask_codecs(store, prefixes)
+        table.append({"step": step, "MB/frame": mb, "cache MB/frame": cmb, "ratio": cmb / mb,
+                      "core-s/frame": cs, "cache core-s/frame": ccs,
+                      "texture+image3d+mask ms": ms, "cache ms": cms, "read ratio": ms / cms,
+                      "texture ms": alone[0], "image3d ms": alone[1], "mask ms": alone[2],
+                      "warp ms": alone[3], "cached texture ms": cached[0],
+                      "open ms/sequence": opening, "max warp error px": error})
+    sizes = [{"array": "raw arrays", "MB/frame": raw / n_frames / 1e6},
+             {"array": "rasterise", "MB/frame": _bytes(url, _prefixes(store, "rasterise"))
+              / n_frames / 1e6}]
+    results = {"views against stored renderings (core-ms per frame, best of 3)": table,
+               "stored sizes": sizes,
+               "warp decode, one frame": _decode_ms(store, prefixes),
+               "3D image view stages (core-ms per frame)": _view_stages(store, prefixes),
+               "chunk reads per frame (core-ms)": _chunk_reads(store, prefixes),
+               "Step 1's 3D image codes": _image3d_layouts(store, prefixes),
+               "warp_residual codecs": _residual_codecs(store, url, args.methods.split(",")),
+               "mask codecs": _mask_codecs(store, prefixes)}
+    write_result(result_name("views", args.quick), results, command=command_line(__file__, argv),
+                 meta={"frames": n_frames, "UV map": f"{shape[1]}x{shape[2]}",
+                       "difficulty": args.difficulty, "methods": args.methods},
+                 results_dir=args.results_dir)
 
 
-def _view_stages(store, prefixes) -> None:
+def _view_stages(store, prefixes) -> list[dict]:
     """Where a 3D image view's time goes: each stage of a frame's read
     (``views.Renderings``) timed alone over frames 1..n of one sequence,
     core-ms per frame, best of 3 passes, for register_global's output and the
@@ -224,6 +247,7 @@ def _view_stages(store, prefixes) -> None:
     from d3dfacs.transforms.views import renderings
     composed = renderings(store, prefixes[0])
     print("\n3D image view stages (core-ms per frame)")
+    rows = []
     for label, views in (("Step 2 (" + composed.frame_warps.prefix.split("/")[-2] + ")",
                           composed.frame_warps), ("register_global", composed)):
         warps = views.frame_warps if views is composed else views
@@ -254,8 +278,10 @@ def _view_stages(store, prefixes) -> None:
         if views is composed:
             moved = [_decoded(warps, *w, identity=False) for w in stored]
             stages["composition"] = lambda i: compose_planes(moved[i], views.template())
-        cells = [f"{name} {_best_ms(stage, n):.1f}" for name, stage in stages.items()]
-        print(f"  {label:18s} " + "   ".join(cells))
+        times = {name: _best_ms(stage, n) for name, stage in stages.items()}
+        print(f"  {label:18s} " + "   ".join(f"{k} {v:.1f}" for k, v in times.items()))
+        rows.append({"view": label, **times})
+    return rows
 
 
 def _decoded(views, nodes, residual, identity: bool):
@@ -265,7 +291,7 @@ def _decoded(views, nodes, residual, identity: bool):
                          views.step_px, identity=identity)
 
 
-def _chunk_reads(store, prefixes) -> None:
+def _chunk_reads(store, prefixes) -> list[dict]:
     """Each array a view reads per frame, read by zarr (``array[i]``) and by
     :func:`d3dfacs.store.chunk_read.read_frame` (what the views use): core-ms
     per frame, best of 3 passes, and whether the two agree."""
@@ -276,6 +302,7 @@ def _chunk_reads(store, prefixes) -> None:
     arrays = {"texture": sources["texture"], "image3d codes": sources["image3d"].array,
               "mask": sources["mask"], "warp_field": views.field, "warp_residual": views.residual}
     print("\nchunk reads per frame (core-ms): zarr array[i] vs read_frame")
+    rows = []
     for name, array in arrays.items():
         n = array.shape[0]
         same = all(np.array_equal(np.asarray(array[i]), read_frame(array, i)) for i in range(n))
@@ -283,9 +310,12 @@ def _chunk_reads(store, prefixes) -> None:
         ours = _best_ms(lambda i: read_frame(array, i), n)
         print(f"  {name:14s} zarr {zarr_ms:5.2f}  read_frame {ours:5.2f}  ({zarr_ms / ours:.1f}x)"
               f"  {'identical' if same else 'DIFFERENT'}")
+        rows.append({"array": name, "zarr ms": zarr_ms, "read_frame ms": ours,
+                     "ratio": zarr_ms / ours, "values": "identical" if same else "DIFFERENT"})
+    return rows
 
 
-def _mask_codecs(store, prefixes) -> None:
+def _mask_codecs(store, prefixes) -> list[dict]:
     """One sequence's Step-1 masks rewritten with the default codec
     (``mask_array_kwargs``: blosc-lz4 unshuffled) and bit-shuffled (the
     previous default): MB and read core-ms per frame."""
@@ -298,14 +328,16 @@ def _mask_codecs(store, prefixes) -> None:
                                             typesize=1)]}
     print("\nmask codecs (one sequence's Step-1 masks: MB/frame, read ms/frame)")
     with tempfile.TemporaryDirectory() as tmp:
-        cells = []
+        cells, rows = [], []
         for k, (name, codec) in enumerate(codecs.items()):
             mb, ms = _rewritten(f"{tmp}/{k}", masks, codec)
             cells.append(f"{name} {mb:.4f} MB {ms:4.2f} ms")
+            rows.append({"codec": name, "MB/frame": mb, "read ms/frame": ms})
         print("  " + "   ".join(cells))
+    return rows
 
 
-def _image3d_layouts(store, prefixes) -> None:
+def _image3d_layouts(store, prefixes) -> list[dict]:
     """Step 1's 3D image codes, one sequence's frames rewritten in three
     encodings (the default ``int16-planar-lz4`` first): MB per frame and the
     best of 3 passes' core-ms per frame to write the codes, to read them, and
@@ -322,6 +354,7 @@ def _image3d_layouts(store, prefixes) -> None:
     planes = [views.planes(i) for i in range(len(codes))]
     print(f"\nStep 1's 3D image codes ({len(codes)} frames; read = the int16 codes by "
           "read_frame, + resample = as a view)")
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("int16-planar-lz4", "int16-lz4", "int16-planar-bitshuffle-zstd"):
             kwargs = dict(encoding_candidates(codes.shape, 0.01)[name])
@@ -334,9 +367,12 @@ def _image3d_layouts(store, prefixes) -> None:
                 read_frame(array, i)), len(codes))
             print(f"  {name:30s} {size:5.2f} MB/frame  write {write:5.1f} ms  read {read:5.1f} ms  "
                   f"read + resample {resampled:5.1f} ms")
+            rows.append({"encoding": name, "MB/frame": size, "write ms/frame": write,
+                         "read ms/frame (codes)": read, "read + resample ms/frame": resampled})
+    return rows
 
 
-def _residual_codecs(store, url, steps) -> None:
+def _residual_codecs(store, url, steps) -> list[dict]:
     """Each Step-2 method's stored warp residuals rewritten with the default
     codec (``_field_kwargs``: blosc-zstd-1 unshuffled in 1 MiB blocks),
     bit-shuffled (the previous default) and blosc-lz4 + byte shuffle: MB per
@@ -350,6 +386,7 @@ def _residual_codecs(store, url, steps) -> None:
                                                    blocksize=1 << 20, shuffle="bitshuffle")],
               "lz4-shuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)]}
     print("\nwarp_residual codecs (MB/frame, read ms/frame)")
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for step in steps:
             residual = np.asarray(renderings(store, _prefixes(store, step)[0]).residual[...])
@@ -358,10 +395,12 @@ def _residual_codecs(store, url, steps) -> None:
                 codec = codec or _field_kwargs(residual.shape, {})["compressors"]
                 mb, ms = _rewritten(f"{tmp}/{step}-{k}", residual, codec)
                 cells.append(f"{name} {mb:.3f} MB {ms:4.1f} ms")
+                rows.append({"step": step, "codec": name, "MB/frame": mb, "read ms/frame": ms})
             print(f"  {step:10s} " + "   ".join(cells))
+    return rows
 
 
-def _decode_ms(store, prefixes) -> None:
+def _decode_ms(store, prefixes) -> list[dict]:
     """The one-pass decode against the OpenCV one it replaced, one frame."""
     import cv2
     from d3dfacs.registration.warp import identity_planes
@@ -390,6 +429,8 @@ def _decode_ms(store, prefixes) -> None:
     print(f"\nwarp decode, one {shape[0]}x{shape[1]} frame: one-pass kernel "
           f"{times['kernel']:.1f} ms, OpenCV {times['opencv']:.1f} ms "
           f"({times['opencv'] / times['kernel']:.2f}x); largest difference {difference:.1e} px")
+    return [{"one-pass kernel ms": times["kernel"], "OpenCV ms": times["opencv"],
+             "ratio": times["opencv"] / times["kernel"], "largest difference px": difference}]
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ from d3dfacs.names import DONE
 from d3dfacs.registration import warp_codec as wc
 from d3dfacs.store import Store
 
+from _results import add_result_arguments, command_line, result_name, write_result
+
 
 def _stored_bytes(codes: np.ndarray) -> int:
     from numcodecs import Blosc
@@ -57,6 +59,7 @@ def main(argv=None) -> None:
     parser.add_argument("store")
     parser.add_argument("--factors", default="3,5,7,9,11,15")
     parser.add_argument("--frames", type=int, default=4, help="frames per sequence (evenly spaced)")
+    add_result_arguments(parser)
     args = parser.parse_args(argv)
     store = Store.open(args.store)
     derived = store.table("derived")
@@ -64,6 +67,7 @@ def main(argv=None) -> None:
     factors = [int(f) for f in args.factors.split(",")]
     print(f"{'step':<18} {'factor':>6} {'coarse max':>10} {'coarse p99.9':>12} {'max px':>7} "
           f"{'residual %':>10} {'KB/frame':>9}")
+    table = []
     for step, rows in derived.groupby("step"):
         prefixes = [p for p in rows["array_path"]
                     if {f"{p}/warp", f"{p}/mask"} <= _arrays(store, p)]
@@ -78,6 +82,15 @@ def main(argv=None) -> None:
                   f"{max(f['max'] for f in found):7.4f} "
                   f"{100 * np.mean([f['nonzero'] for f in found]):10.2f} "
                   f"{np.mean([f['bytes'] for f in found]) / 1e3:9.1f}", flush=True)
+            table.append({"step": step, "factor px": factor, "coarse max px": float(coarse.max()),
+                          "coarse p99.9 px": float(np.quantile(coarse, 0.999)),
+                          "max px (with residual)": max(f["max"] for f in found),
+                          "residual %": 100 * float(np.mean([f["nonzero"] for f in found])),
+                          "KB/frame": float(np.mean([f["bytes"] for f in found])) / 1e3})
+    write_result("warp_codec", table, command=command_line(__file__, argv),
+                 results_dir=args.results_dir,
+                 meta={"frames per sequence": args.frames,
+                       "KB/frame codec": "blosc-zstd-3 bit shuffle"})
 
 
 def _arrays(store, prefix: str) -> set[str]:
