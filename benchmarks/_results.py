@@ -178,7 +178,9 @@ def header_line(record: dict) -> str:
 def render_markdown(record: dict) -> str:
     parts = [header_line(record)]
     meta = record.get("meta") or {}
-    if meta:
+    if record.get("transcribed") and set(meta) == {"conditions"}:
+        parts.append(f"Conditions: {meta['conditions']}.")
+    elif meta:
         parts.append("Parameters: " + ", ".join(f"{k} = {format_value(v)}"
                                                 for k, v in meta.items()) + ".")
     for title, rows in record["tables"].items():
