@@ -11,10 +11,8 @@ Run ``nice -n 10 .venv/bin/python benchmarks/bench_checksums.py`` (add
    model's arrays. Then ``--flips`` times (default 300, seed 16) one random
    bit of one stored chunk is flipped, the kinds taken in turn (every kind
    gets its share), ``check_store(deep=True)`` is run, and the flip undone.
-   Measured (issue 26, 2 shared cores): 204 chunks of 43 kinds, 300/300
-   flips detected (every kind 7/7 or 6/6), 20/20 swaps; ~5 s per whole-store
-   deep check, so ~25 min with ``--detection-only``; ``--flips 86`` (two
-   per kind) takes ~7 min. Also two
+   A whole-store deep check takes a few seconds, so the default 300 flips
+   take ~25 min on the shared 2 cores (``--quick``: 20 flips). Also two
    chunks of one array are swapped ``--swaps`` times. Printed: detected /
    trials, per array kind. Truth is planted (we flipped the bit), so a
    miss is a miss.
@@ -23,6 +21,9 @@ Run ``nice -n 10 .venv/bin/python benchmarks/bench_checksums.py`` (add
    from a local Zarr v3 store with the store's codec chain without and with
    the trailing ``crc32c`` codec, same run, median of ``--repeats``. Printed:
    seconds and the overhead in %.
+
+Writes ``docs/results/checksum_detection[-quick]`` and
+``checksum_cost[-quick]`` (``benchmarks/_results.py``).
 """
 from __future__ import annotations
 

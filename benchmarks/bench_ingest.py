@@ -9,7 +9,7 @@ Run ``.venv/bin/python benchmarks/bench_ingest.py`` (paper-size frames: a
    (ratio to raw bytes), write MB/s and the time to read one frame back, for
    one-frame and four-frame texture chunks. This is how the store's
    defaults (``d3dfacs.store.TEXTURE_CODEC``/``MESH_CODEC``,
-   ``default_chunks``) were chosen; the numbers are in ``schemas/store.md``.
+   ``default_chunks``) were chosen (``docs/performance.md``, "Store codecs").
 2. **Ingest throughput**: ``d3dfacs.ingest.ingest`` with 1 and 2 workers
    on a generated sequence, in frames/s and MB/s of source files, against
    the baseline a user would otherwise write (``trimesh.load`` + PIL +

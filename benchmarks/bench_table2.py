@@ -8,7 +8,7 @@ oracle), the calibration test (each method's median over the 8 rows against
 the paper's median; AAM-TPS < LK on how many rows, how many significant),
 and the difficulty measures per row; writes the same as CSV in ``OUT``.
 
-Run (2 shared cores; see ``schemas/evaluation.md`` for the measured time)::
+Run (2 shared cores; ``docs/evaluation.md`` gives a measured run time)::
 
     nice -n 10 .venv/bin/python benchmarks/bench_table2.py --out /tmp/bench_table2 \\
         --seeds 3 --resolution 512x640 --frames 40

@@ -14,14 +14,14 @@ stored (a store of the previous layout, or steps run with
   ``error_bound_px()`` = 1/16 px;
 - ``residual %``: pixels with a nonzero residual;
 - ``KB/frame``: bytes of nodes + residual compressed with blosc-zstd-3 and
-  bit shuffle (the transforms' codec when ``schemas/registration.md``'s
-  table was measured; they now write zstd-1 unshuffled in 1 MiB blocks,
+  bit shuffle (the transforms' codec when the table in
+  ``docs/registration.md`` was measured; they now write zstd-1 unshuffled in 1 MiB blocks,
   which ``bench_views.py``'s "warp_residual codecs" lines measure).
 
     python benchmarks/bench_warp_codec.py STORE [--factors 3,5,7,9,11,15] [--frames 4]
 
-The chosen ``DEFAULT_FACTOR`` and the measured table are in
-``schemas/registration.md``.
+The chosen ``DEFAULT_FACTOR``: ``schemas/registration.md``; the measured
+table (``docs/results/warp_codec``): ``docs/registration.md``.
 """
 from __future__ import annotations
 
