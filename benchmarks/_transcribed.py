@@ -6,8 +6,8 @@ re-measured for this release. Each entry is the table the docs printed, with
 the command and the date it was measured; :func:`_results.write_result` with
 ``measured=DATE`` writes it to ``docs/results/NAME.json`` / ``NAME.md``
 labelled "not re-measured in this release". Running the benchmark's command
-replaces the file with a fresh measurement (same ``NAME``); then drop its
-entry here.
+replaces the file with a fresh measurement (same ``NAME``), which this script
+then never overwrites; drop the entry here.
 
     python benchmarks/_transcribed.py            # (re)write every entry
     python benchmarks/_transcribed.py table2     # only these
@@ -16,6 +16,8 @@ entry here.
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from _results import RESULTS_DIR, write_result
 
@@ -218,6 +220,71 @@ entry("warp_codec", "python benchmarks/bench_warp_codec.py STORE", "2026-12-15",
 | lk_tps | 15 | 1.902 | 0.616 | 0.0625 | 2.35 | 11.7 |
 """})
 
+entry("views", "nice -n 10 python benchmarks/bench_views.py --frames 6 --workdir DIR", "2026-12-15",
+      "table2 preset, 1 subject, 2 sequences x 6 frames, 1024x1280, ~30K vertices, paper "
+      "difficulty; one core; 2 shared cores at load ~1; read figures vary by up to ~+-15% "
+      "from run to run", {
+          "views against stored renderings (core-ms per frame, best of 3)": """
+| step | MB/frame | cache MB/frame | ratio | core-s/frame | cache core-s/frame | texture+image3d+mask ms | cache ms | read ratio | texture ms | image3d ms | mask ms | warp ms | cached texture ms | open ms/sequence | max warp error px |
+|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|
+| lk | 0.056 | 8.29 | 148.6 | 0.251 | 0.420 | 39.2 | 16.7 | 2.34 | 22.7 | 26.3 | 9.7 | 5.7 | 3.1 | 0.8 | 0.0625 |
+| lk_tps | 0.036 | 10.05 | 280.4 | 0.136 | 0.288 | 41.2 | 16.4 | 2.52 | 24.5 | 27.1 | 10.4 | 5.9 | 2.7 | 2.4 | 0.0625 |
+| aam_tps | 0.045 | 9.52 | 209.7 | 0.135 | 0.283 | 39.7 | 18.6 | 2.13 | 22.6 | 25.6 | 9.9 | 5.3 | 2.9 | 1.8 | 0.0625 |
+| aam_flow | 0.069 | 9.82 | 142.4 | 0.367 | 0.492 | 38.1 | 19.2 | 1.99 | 22.4 | 27.5 | 10.4 | 5.9 | 3.2 | 2.0 | 0.0625 |
+| aam_dense | 0.121 | 9.91 | 81.9 | 0.305 | 0.447 | 39.9 | 19.4 | 2.06 | 24.0 | 31.2 | 11.2 | 6.5 | 3.0 | 0.3 | 0.0625 |
+| global_aam_dense | 0.021 | 11.21 | 538.6 | 0.105 | 0.337 | 47.8 | 19.2 | 2.48 | 31.8 | 37.8 | 18.5 | 14.1 | 3.8 | 6.8 | 0.0625 |
+""",
+          "stored sizes": """
+| array | MB/frame |
+|---|---|
+| raw arrays | 3.36 |
+| rasterise | 1.74 |
+""",
+          "chunk reads per frame (core-ms)": """
+| array | zarr ms | read_frame ms | values |
+|---|---|---|---|
+| texture | 6.09 | 3.83 | identical |
+| image3d codes | 9.78 | 2.65 | identical |
+| mask | 1.35 | 0.10 | identical |
+| warp_field | 1.14 | 0.13 | identical |
+| warp_residual | 2.90 | 1.20 | identical |
+""",
+          "Step 1's 3D image codes": """
+| encoding | MB/frame | write ms/frame | read ms/frame (codes) | read + resample ms/frame |
+|---|---|---|---|---|
+| int16-planar-lz4 | 1.74 | 11.6 | 2.3 | 19.1 |
+| int16-lz4 | 2.59 | 9.2 | 2.0 | 19.0 |
+| int16-planar-bitshuffle-zstd | 1.30 | 17.1 | 5.8 | 22.7 |
+"""})
+
+entry("pipeline_12frames", "nice -n 10 python benchmarks/bench_pipeline.py --frames 12 --csv "
+      "bench_pipeline.csv --markdown", "2026-12-15",
+      "2 sequences x 12 frames, 1024x1280, ~30K vertices, every step in process; 2 shared "
+      "cores at load ~1, run-to-run spread ~+-10%; full corpus = 47000 frames", {
+          "per step, full corpus = 47000 frames": """
+| step | stored MB per frame | full corpus | s/frame per worker | frames/hour/worker | worker-hours, 47K frames |
+|---|---|---|---|---|---|
+| raw OBJ+BMP files | 7.47 | 351 GB |  |  |  |
+| ingest | 2.60 | 122 GB | 0.07 | 52,782 | 0.9 |
+| rasterise | 1.71 | 81 GB | 0.03 | 102,924 | 0.5 |
+| lk | 0.08 | 4 GB | 0.29 | 12,350 | 3.8 |
+| lk_tps | 0.04 | 2 GB | 0.15 | 24,772 | 1.9 |
+| aam_tps | 0.05 | 2 GB | 0.13 | 27,108 | 1.7 |
+| aam_flow | 0.07 | 3 GB | 0.41 | 8,763 | 5.4 |
+| aam_dense | 0.13 | 6 GB | 0.32 | 11,085 | 4.2 |
+| register_global | 0.01 | 0 GB | 0.06 | 63,001 | 0.7 |
+| sample_meshes | 0.24 | 11 GB | 0.03 | 108,379 | 0.4 |
+| procrustes | 0.25 | 12 GB | 0.02 | 166,756 | 0.3 |
+| build_model | 0.16 | 7 GB | 0.07 | 52,523 | 0.9 |
+| register_global (aam_tps) | 0.01 | 0 GB | 0.07 | 54,668 | 0.9 |
+| sample_meshes (aam_tps) | 0.24 | 11 GB | 0.04 | 97,912 | 0.5 |
+| procrustes (aam_tps) | 0.25 | 12 GB | 0.02 | 150,934 | 0.3 |
+| build_model (aam_tps) | 0.07 | 3 GB | 0.07 | 51,504 | 0.9 |
+| one full chain (ingest..build_model), aam_dense |  |  | 0.61 | 5,917 | 7.9 |
+| one full chain (ingest..build_model), aam_tps |  |  | 0.43 | 8,327 | 5.6 |
+| whole store (raw, rasterise, 5 methods, one chain) | 5.35 | 251 GB |  |  |  |
+"""})
+
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
@@ -227,6 +294,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     for name in args.names or ENTRIES:
         item = ENTRIES[name]
+        existing = Path(args.results_dir) / f"{name}.json"
+        if existing.exists() and not json.loads(existing.read_text()).get("transcribed"):
+            print(f"{name}: kept the measured {existing} (not replaced by the transcription)")
+            continue
         write_result(name, {title: rows_from_markdown(text) for title, text in item["tables"].items()},
                      command=item["command"], measured=item["measured"],
                      meta={"conditions": item["note"]}, results_dir=args.results_dir)
