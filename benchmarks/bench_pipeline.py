@@ -393,7 +393,8 @@ def orchestrate(args) -> int:
     frames = f"{args.sequences} sequence(s) x {args.frames} frames"
     write_result(result_name(f"pipeline_{args.frames}frames", args.quick),
                  {f"per step, full corpus = {FULL_CORPUS_FRAMES} frames": _sizing(rows),
-                  "this checkout (new) beside the baseline (old), same run": layout},
+                  ("this checkout (new) beside the baseline (old), same run" if old
+                   else "this checkout, per step"): layout},
                  command=command_line(__file__), results_dir=args.results_dir,
                  meta={"corpus": frames, "UV map": args.resolution, "vertices": args.vertices,
                        "baseline": "none" if args.no_baseline else args.baseline_ref})
