@@ -232,7 +232,7 @@ def main(argv=None) -> None:
                "warp_residual codecs": _residual_codecs(store, url, args.methods.split(",")),
                "mask codecs": _mask_codecs(store, prefixes)}
     write_result(result_name("views", args.quick), results, command=command_line(__file__, argv),
-                 meta={"frames": n_frames, "UV map": f"{shape[1]}x{shape[2]}",
+                 meta={"frames (all sequences)": n_frames, "UV map": f"{shape[1]}x{shape[2]}",
                        "difficulty": args.difficulty, "methods": args.methods},
                  results_dir=args.results_dir)
 
