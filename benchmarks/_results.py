@@ -154,9 +154,11 @@ def format_value(value) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
+    """Rows as a markdown table; a column empty in every row is left out."""
     columns: list[str] = []
     for row in rows:
         columns += [c for c in row if c not in columns]
+    columns = [c for c in columns if any(format_value(r.get(c)) for r in rows)]
     lines = ["| " + " | ".join(format_value(c) for c in columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(format_value(row.get(c)) for c in columns) + " |" for row in rows]
     return "\n".join(lines)

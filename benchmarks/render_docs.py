@@ -7,6 +7,7 @@ benchmark::
 
     python benchmarks/render_docs.py            # rewrite the blocks
     python benchmarks/render_docs.py --check    # exit 1 if a block is stale or missing
+    python benchmarks/render_docs.py --rerender # NAME.md from NAME.json first
 
 A block naming a result file that does not exist is an error (exit 2),
 so a renamed benchmark cannot leave a figure behind silently.
@@ -15,6 +16,7 @@ so a renamed benchmark cannot leave a figure behind silently.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -42,8 +44,17 @@ def main(argv=None) -> int:
                                      epilog="example: python benchmarks/render_docs.py --check")
     parser.add_argument("--docs", default=str(ROOT / "docs"), help="folder of the pages")
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if stale")
+    parser.add_argument("--rerender", action="store_true",
+                        help="first rewrite every docs/results/NAME.md from NAME.json "
+                             "(after a change to benchmarks/_results.py's format)")
     args = parser.parse_args(argv)
     docs = Path(args.docs)
+    if args.rerender and not args.check:
+        from _results import render_markdown
+        for record in sorted((docs / "results").glob("*.json")):
+            data = json.loads(record.read_text())
+            if "tables" in data:  # a result of _results.write_result
+                record.with_suffix(".md").write_text(render_markdown(data))
     stale, status = [], 0
     for page in sorted(docs.glob("*.md")):
         text = page.read_text()
