@@ -35,9 +35,11 @@ METHOD_LABELS: dict[str, str] = {"lk": "LK", "lk_tps": "LK+TPS", "aam_tps": "AAM
                                  "aam_flow": "AAM+flow", "aam_dense": "AAM+dense"}
 
 #: Steps 3-6's default Step-2 method: the one the registration benchmark
-#: measures lowest on dense error on all 8 Table-2 rows and on landmark error
-#: on 7 of 8 (``benchmarks/bench_registration_methods.py``,
-#: ``schemas/registration.md``); ``d3dfacs evaluate`` prints the measured ranking.
+#: (``benchmarks/bench_registration_methods.py``) measures lowest on dense
+#: error on every Table-2 row of the synthetic ``table2`` corpus at ``paper``
+#: difficulty; the regime, seeds and CIs are in ``docs/registration.md``
+#: (figures from ``docs/results/``). ``d3dfacs evaluate`` prints the ranking
+#: measured on a given store.
 DEFAULT_METHOD = "aam_dense"
 
 # -- the pipeline's steps ---------------------------------------------------------
