@@ -1,7 +1,9 @@
-"""Action-unit displacements in shape-parameter space, learned from FACS-coded
-peak frames: what :meth:`d3dfacs.model.MorphableModel.synthesise` adds to
-the neutral parameters to show a FACS combination (the paper's motivation,
-animating the model from FACS codes)."""
+"""Action-unit displacements in shape- and texture-parameter space, learned
+from FACS-coded peak frames: what :meth:`d3dfacs.model.MorphableModel.synthesise`
+and :meth:`~d3dfacs.model.MorphableModel.synthesise_texture` add to the
+neutral parameters to show a FACS combination (the paper's motivation,
+animating the model from FACS codes; an AU changes the skin's look too:
+wrinkles, the lips' colour, the mouth's inside)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -36,6 +38,11 @@ class AUBasis:
     ridge : float
     residual_rms : float
         RMS over sequences and parameters of the least-squares residual.
+    texture_displacements : (a, k_I) float64 or None
+        The same for the texture parameters ``b_I`` (grey levels); None for
+        a basis learnt from shape alone (models saved before schema 2).
+    texture_neutral : (k_I,) float64 or None
+        Mean neutral texture parameters.
     """
 
     codes: np.ndarray
@@ -44,6 +51,8 @@ class AUBasis:
     counts: np.ndarray
     ridge: float = 0.0
     residual_rms: float = float("nan")
+    texture_displacements: np.ndarray | None = None
+    texture_neutral: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "codes", np.asarray(self.codes, dtype=np.int64))
@@ -56,6 +65,22 @@ class AUBasis:
             raise ParameterError("AUBasis arrays disagree in shape: codes "
                                  f"{self.codes.shape}, displacements {self.displacements.shape}, "
                                  f"neutral {self.neutral.shape}, counts {self.counts.shape}")
+        if (self.texture_displacements is None) != (self.texture_neutral is None):
+            raise ParameterError("AUBasis needs both texture_displacements and texture_neutral "
+                                 "or neither")
+        if self.texture_displacements is not None:
+            moves = np.asarray(self.texture_displacements, dtype=np.float64)
+            neutral = np.asarray(self.texture_neutral, dtype=np.float64)
+            if moves.ndim != 2 or moves.shape[0] != a or neutral.shape != (moves.shape[1],):
+                raise ParameterError(f"AUBasis texture arrays disagree: displacements "
+                                     f"{moves.shape} for {a} AUs, neutral {neutral.shape}")
+            object.__setattr__(self, "texture_displacements", moves)
+            object.__setattr__(self, "texture_neutral", neutral)
+
+    @property
+    def has_texture(self) -> bool:
+        """Whether the basis also drives the texture parameters."""
+        return self.texture_displacements is not None
 
     def weights(self, facs, intensity: float | Mapping = 1.0) -> np.ndarray:
         """(a,) weight of each known AU for a FACS string.
@@ -106,10 +131,35 @@ class AUBasis:
         """(k,) shape parameters: ``neutral + Σ weight_a displacement_a``."""
         return self.neutral + self.weights(facs, intensity) @ self.displacements
 
+    def texture_parameters(self, facs, intensity: float | Mapping = 1.0) -> np.ndarray:
+        """(k_I,) texture parameters: ``texture_neutral + Σ weight_a texture_displacement_a``.
+
+        Raises
+        ------
+        ParameterError
+            If the basis was learnt without texture parameters.
+        """
+        if not self.has_texture:
+            raise ParameterError("the AU basis holds no texture displacements (learnt from "
+                                 "shape alone; rebuild the model)")
+        return self.texture_neutral + self.weights(facs, intensity) @ self.texture_displacements
+
+
+def _check_pair(peak, neutral, k: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    peak = np.asarray(peak, dtype=np.float64)
+    neutral = np.asarray(neutral, dtype=np.float64)
+    if peak.ndim != 2 or peak.shape != neutral.shape:
+        raise ParameterError(f"peak {what} {peak.shape} and neutral {what} {neutral.shape} "
+                             "must both be (n_seq, k)")
+    if peak.shape[1] != k:
+        raise ParameterError(f"{what} have k={peak.shape[1]} but the model has {k} components")
+    return peak, neutral
+
 
 def learn_au_displacements(model: "MorphableModel | LinearModel", peak_params: np.ndarray,
                            neutral_params: np.ndarray, au_sets: Iterable, *,
-                           ridge: float = 1e-3) -> AUBasis:
+                           ridge: float = 1e-3, peak_texture: np.ndarray | None = None,
+                           neutral_texture: np.ndarray | None = None) -> AUBasis:
     """Learn each AU's displacement from FACS-coded peak frames.
 
     Solves the ridge least-squares problem ``min ||A D - (peak - neutral)||² +
@@ -128,20 +178,26 @@ def learn_au_displacements(model: "MorphableModel | LinearModel", peak_params: n
     ridge : float
         Tikhonov weight (in units of sequences); keeps AUs that always
         co-occur (a rank-deficient design) solvable.
+    peak_texture, neutral_texture : (n_seq, k_I) float arrays, optional
+        Texture parameters ``b_I`` of the same frames: the same regression
+        then gives each AU's texture displacement (its wrinkles, the lips'
+        colour), so synthesis drives appearance as well as shape.
 
     Returns
     -------
     AUBasis
     """
     shape = model if isinstance(model, LinearModel) else model.shape
-    peak = np.asarray(peak_params, dtype=np.float64)
-    neutral = np.asarray(neutral_params, dtype=np.float64)
-    if peak.ndim != 2 or peak.shape != neutral.shape:
-        raise ParameterError(f"peak_params {peak.shape} and neutral_params {neutral.shape} "
-                             "must both be (n_seq, k)")
-    if peak.shape[1] != shape.n_components:
-        raise ParameterError(f"parameters have k={peak.shape[1]} but the shape model has "
-                             f"{shape.n_components} components")
+    peak, neutral = _check_pair(peak_params, neutral_params, shape.n_components, "parameters")
+    texture_pair = None
+    if (peak_texture is None) != (neutral_texture is None):
+        raise ParameterError("pass both peak_texture and neutral_texture or neither")
+    if peak_texture is not None:
+        texture_pair = _check_pair(peak_texture, neutral_texture,
+                                   np.shape(peak_texture)[-1], "texture parameters")
+        if texture_pair[0].shape[0] != peak.shape[0]:
+            raise ParameterError(f"{texture_pair[0].shape[0]} texture rows for "
+                                 f"{peak.shape[0]} sequences")
     combos = [as_combo(s) for s in au_sets]
     if len(combos) != peak.shape[0]:
         raise ParameterError(f"{len(combos)} AU sets for {peak.shape[0]} sequences")
@@ -158,6 +214,11 @@ def learn_au_displacements(model: "MorphableModel | LinearModel", peak_params: n
     gram = design.T @ design + ridge * np.eye(len(codes))
     displacements = np.linalg.solve(gram, design.T @ target)
     residual = target - design @ displacements
+    texture = {}
+    if texture_pair is not None:
+        peak_i, neutral_i = texture_pair
+        texture = {"texture_displacements": np.linalg.solve(gram, design.T @ (peak_i - neutral_i)),
+                   "texture_neutral": neutral_i.mean(axis=0)}
     return AUBasis(codes=codes, displacements=displacements, neutral=neutral.mean(axis=0),
                    counts=design.sum(axis=0).astype(np.int64), ridge=float(ridge),
-                   residual_rms=float(np.sqrt(np.mean(residual ** 2))))
+                   residual_rms=float(np.sqrt(np.mean(residual ** 2))), **texture)

@@ -108,6 +108,13 @@ class MorphableModel:
             raise ParameterError("AU basis has k="
                                  f"{self.au_basis.displacements.shape[1]} but the shape "
                                  f"model has {self.shape.n_components} components")
+        if self.au_basis is not None and self.au_basis.has_texture and (
+                self.texture is None or self.au_basis.texture_displacements.shape[1]
+                != self.texture.n_components):
+            raise ParameterError("AU basis has texture displacements for "
+                                 f"k_I={self.au_basis.texture_displacements.shape[1]} but the "
+                                 "model's texture has "
+                                 f"{0 if self.texture is None else self.texture.n_components}")
         object.__setattr__(self, "faces", faces)
         object.__setattr__(self, "uv_grid", uv)
         object.__setattr__(self, "trained_on", trained_on_frame(self.trained_on))
@@ -196,8 +203,13 @@ class MorphableModel:
             texture = texture.truncate(k_texture)
         basis = self.au_basis
         if basis is not None:
+            kept = {}
+            if basis.has_texture:
+                k_i = texture.n_components
+                kept = {"texture_displacements": basis.texture_displacements[:, :k_i],
+                        "texture_neutral": basis.texture_neutral[:k_i]}
             basis = dataclasses.replace(basis, displacements=basis.displacements[:, :k_shape],
-                                        neutral=basis.neutral[:k_shape])
+                                        neutral=basis.neutral[:k_shape], **kept)
         return dataclasses.replace(self, shape=self.shape.truncate(k_shape), texture=texture,
                                    au_basis=basis)
 
@@ -238,3 +250,32 @@ class MorphableModel:
         if base == "mean":
             b = b - self.au_basis.neutral
         return self.reconstruct(b)
+
+    def synthesise_texture(self, facs, intensity: float | Mapping = 1.0, *,
+                           base: str = "neutral") -> np.ndarray:
+        """The texture showing a FACS combination: base + Σ AU texture displacements.
+
+        The texture counterpart of :meth:`synthesise` (same arguments): the
+        AUs' wrinkles, lip colour and mouth interior, as learnt from the
+        peak frames' texture parameters.
+
+        Returns
+        -------
+        ``texture_shape`` float32, grey levels (0-255, not clipped)
+
+        Raises
+        ------
+        ParameterError
+            Without a texture model, or an AU basis with texture displacements.
+        """
+        self._need_texture()
+        if self.au_basis is None or not self.au_basis.has_texture:
+            raise ParameterError(f"model {self.name!r} has no AU texture displacements "
+                                 "(built before they were learnt, or without a texture "
+                                 "model); rebuild it with build_model")
+        if base not in ("neutral", "mean"):
+            raise ParameterError(f"base must be 'neutral' or 'mean', got {base!r}")
+        b = self.au_basis.texture_parameters(facs, intensity)
+        if base == "mean":
+            b = b - self.au_basis.texture_neutral
+        return self.reconstruct_texture(b)

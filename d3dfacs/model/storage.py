@@ -11,10 +11,14 @@ from .build import jsonable
 from .linear import LinearModel
 from .morphable import MorphableModel
 
-__all__ = ["save_model", "load_model", "list_models", "MODEL_KIND", "SCHEMA_VERSION"]
+__all__ = ["save_model", "load_model", "list_models", "MODEL_KIND", "SCHEMA_VERSION",
+           "READABLE_VERSIONS"]
 
 MODEL_KIND = "d3dfacs.morphable_model"
-SCHEMA_VERSION = 1
+#: 2: optional ``au_basis/texture_displacements`` and ``au_basis/texture_neutral``.
+SCHEMA_VERSION = 2
+#: Versions :func:`load_model` reads (a version-1 model has a shape-only AU basis).
+READABLE_VERSIONS = (1, 2)
 
 
 def _open_group(group, mode: str):
@@ -106,6 +110,10 @@ def save_model(model: MorphableModel, group, *, overwrite: bool = False):
         _write(g, "au_basis/displacements", basis.displacements, ["au", "component"])
         _write(g, "au_basis/neutral", basis.neutral, ["component"])
         _write(g, "au_basis/counts", basis.counts.astype(np.int32), ["au"])
+        if basis.has_texture:
+            _write(g, "au_basis/texture_displacements", basis.texture_displacements,
+                   ["au", "texture_component"])
+            _write(g, "au_basis/texture_neutral", basis.texture_neutral, ["texture_component"])
     # Attributes last: a group without them is an interrupted write.
     g.attrs.update({
         "kind": MODEL_KIND, "schema_version": SCHEMA_VERSION, "name": model.name,
@@ -177,9 +185,9 @@ def load_model(group, name: str | None = None) -> MorphableModel:
     if attrs.get("kind") != MODEL_KIND:
         raise StoreError(f"{g.store_path}: not a complete d3dfacs model (kind="
                          f"{attrs.get('kind')!r}; an interrupted save?)")
-    if attrs.get("schema_version") != SCHEMA_VERSION:
+    if attrs.get("schema_version") not in READABLE_VERSIONS:
         raise SchemaError(f"{g.store_path}: schema_version {attrs.get('schema_version')!r}, "
-                          f"this code reads {SCHEMA_VERSION}")
+                          f"this code reads {', '.join(map(str, READABLE_VERSIONS))}")
     ids = np.asarray(attrs.get("trained_on_sequence_ids", []), dtype=object)
     codes = _read(g, "trained_on_sequence")
     frames = _read(g, "trained_on_frame")
@@ -191,11 +199,16 @@ def load_model(group, name: str | None = None) -> MorphableModel:
     basis = None
     if "au_basis" in g:
         sub = g["au_basis"]
+        texture = {}
+        if "texture_displacements" in sub:
+            texture = {"texture_displacements": _read(g, "au_basis/texture_displacements"),
+                       "texture_neutral": _read(g, "au_basis/texture_neutral")}
         basis = AUBasis(codes=_read(g, "au_basis/codes"),
                         displacements=_read(g, "au_basis/displacements"),
                         neutral=_read(g, "au_basis/neutral"), counts=_read(g, "au_basis/counts"),
                         ridge=float(sub.attrs.get("ridge", 0.0)),
-                        residual_rms=float(sub.attrs.get("residual_rms", float("nan"))))
+                        residual_rms=float(sub.attrs.get("residual_rms", float("nan"))),
+                        **texture)
     texture_shape = attrs.get("texture_shape")
     try:
         return MorphableModel(
