@@ -12,7 +12,8 @@ from ..errors import ParameterError
 if TYPE_CHECKING:
     from .morphable import MorphableModel
 
-__all__ = ["texture_size", "uv_texture_samples", "texture_region", "model_texture_image"]
+__all__ = ["texture_size", "uv_texture_samples", "uv_texture_missing", "texture_region",
+           "model_texture_image", "fill_outside_region"]
 
 
 def texture_size(shape: tuple[int, int], rows: int) -> tuple[int, int]:
@@ -71,6 +72,32 @@ def uv_texture_samples(textures: np.ndarray, masks: np.ndarray, region: np.ndarr
     return out
 
 
+def uv_texture_missing(masks: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Pixels of the model's face that a frame's scan does not cover.
+
+    The pixels :func:`uv_texture_samples` fills from the nearest covered
+    one: the texture PCA treats them as missing data
+    (:func:`d3dfacs.geometry.missing_pca.em_pca`) rather than as colours.
+
+    Parameters
+    ----------
+    masks : (frames, rows_m, cols_m) bool, the registered textures' coverage
+    region : (rows_t, cols_t) bool, at the model's size
+
+    Returns
+    -------
+    (frames, rows_t, cols_t) bool
+    """
+    import cv2
+
+    out = np.zeros((len(masks),) + tuple(region.shape), bool)
+    for i, mask in enumerate(masks):
+        weight = cv2.resize(np.asarray(mask, np.float32), region.shape[::-1],
+                            interpolation=cv2.INTER_AREA)
+        out[i] = region & ~(weight > 1e-3)  # the same coverage test as uv_texture_samples
+    return out
+
+
 def texture_region(masks: np.ndarray, rows: int, share: float = 0.5) -> np.ndarray:
     """Pixels (at the model's size) covered in at least ``share`` of ``masks``."""
     import cv2
@@ -96,3 +123,32 @@ def model_texture_image(model: MorphableModel, b_I: np.ndarray | None = None) ->
     if not np.isfinite(image).all():  # clip keeps NaN, and its uint8 cast is undefined
         raise ParameterError("model_texture_image: b_I or the model's texture is not finite")
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def fill_outside_region(image: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
+    """A UV image whose pixels outside the face take the nearest face pixel.
+
+    The texture model is 0 (black) outside its face region; a mesh triangle
+    whose UVs reach past the region's edge (bilinear lookups, the outer
+    ring of vertices) would show black on the exported face. Filling them
+    from the nearest face pixel keeps the face free of black pixels.
+
+    Parameters
+    ----------
+    image : (rows, cols, 3) array
+    region : (rows, cols) bool, optional
+        The face; default: pixels that are not exactly 0 in every channel.
+
+    Returns
+    -------
+    (rows, cols, 3) array of ``image``'s dtype
+    """
+    from scipy import ndimage
+
+    image = np.asarray(image)
+    region = np.any(image != 0, axis=2) if region is None else np.asarray(region, bool)
+    if region.all() or not region.any():
+        return image.copy()
+    rows, cols = ndimage.distance_transform_edt(~region, return_distances=False,
+                                                return_indices=True)
+    return image[rows, cols]
