@@ -5,8 +5,9 @@ from ._common import add_overwrite_argument, add_store_arguments, open_store
 
 NAME = "synthesise"
 ORDER = 52
-HELP = ("Synthesise a face for a FACS combination with the model's AU basis; write OBJ + MTL + "
-        "PNG (the model's mean UV texture, or a checkerboard).")
+HELP = ("Synthesise a face for a FACS combination with the model's AU basis (shape and "
+        "texture: wrinkles, lip colour); write OBJ + MTL + PNG (the synthesised UV texture, "
+        "or a checkerboard).")
 EXAMPLES = """
   d3dfacs synthesise STORE default "12+25" --out smile.obj
   d3dfacs synthesise STORE default "26" --intensity 0.5 --out jaw.obj
@@ -25,9 +26,9 @@ def configure(parser) -> None:
                              "must exist; all three or none are written)")
     add_overwrite_argument(parser, "--out (the .obj, .mtl and .png)")
     parser.add_argument("--texture", choices=("model", "checkerboard"), default="model",
-                        help="the PNG: the texture model's mean UV image (default; a model "
-                             "without a UV texture model falls back to the checkerboard) or a "
-                             "checkerboard showing the surface's stretch")
+                        help="the PNG: the UV texture synthesised from the AUs (default; a "
+                             "model without a UV texture model falls back to the checkerboard) "
+                             "or a checkerboard showing the surface's stretch")
 
 
 def run(args) -> int:

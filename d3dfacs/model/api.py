@@ -105,6 +105,33 @@ def _file_stem(store, sequence_id: str) -> str:
     return str(row.iloc[0]["folder"])
 
 
+def synthesised_appearance(model: MorphableModel, facs, *, intensity: float = 1.0):
+    """Mesh and UV texture image showing ``facs`` (both driven by the AU basis).
+
+    Returns
+    -------
+    (mesh, image, driven)
+        ``mesh`` (n, 3) float32 mm; ``image`` a (rows, cols, 3) uint8 UV image
+        or None (no UV texture model); ``driven`` is True when the image was
+        synthesised from the AUs, False when it is the mean texture (a model
+        built before AU texture displacements were learnt).
+    """
+    from .texture import fill_outside_region
+    mesh = model.synthesise(facs, intensity=intensity)
+    if model.texture is None or len(model.texture_shape) != 3:
+        return mesh, None, False
+    region = np.any(model.texture.mean.reshape(model.texture_shape) != 0, axis=2)
+    driven = model.au_basis is not None and model.au_basis.has_texture
+    texture = (model.synthesise_texture(facs, intensity=intensity) if driven
+               else model.texture.mean.reshape(model.texture_shape))
+    if not np.isfinite(texture).all():
+        raise ParameterError(f"synthesised texture of {str(facs)!r} is not finite")
+    image = np.clip(np.rint(texture), 0, 255).astype(np.uint8)
+    # Outside the model's face the texture is 0: give those pixels the nearest
+    # face colour so no triangle at the face's edge samples black.
+    return mesh, fill_outside_region(image, region), driven
+
+
 def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float = 1.0,
                    texture: str = "model", overwrite: bool = False) -> tuple[dict, bool]:
     """Write a face showing ``facs`` as OBJ + MTL + PNG (the CLI's ``synthesise``).
@@ -118,10 +145,12 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
     out_path : path-like
         The ``.obj``; the ``.mtl`` and ``.png`` go beside it.
     intensity : float
-        Scale of every AU's learnt displacement.
+        Scale of every AU's learnt displacement (shape and texture).
     texture : {"model", "checkerboard"}
-        The PNG: the texture model's mean UV image (eq. 3's ``I_mean``), or
-        a checkerboard showing the surface's stretch.
+        The PNG: the texture synthesised from the AUs (the model's AU texture
+        displacements on its mean neutral texture: wrinkles, lip colour; the
+        mean texture ``I_mean`` for a model built without them), or a
+        checkerboard showing the surface's stretch.
     overwrite : bool
         Replace existing files of the three names; otherwise they are an
         error, raised before any work. Written all-or-nothing; no other file
@@ -135,13 +164,13 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
         model has no UV texture model).
     """
     from .export import export_textured_obj, textured_obj_paths
-    from .texture import model_texture_image
     if texture not in ("model", "checkerboard"):
         raise ParameterError(f"texture must be 'model' or 'checkerboard', got {texture!r}")
     check_files(list(textured_obj_paths(out_path).values()), overwrite=overwrite)
     model = open_model(store, model_name)
-    mesh = model.synthesise(facs, intensity=intensity)
-    image = model_texture_image(model) if texture == "model" else None
+    mesh, image, _ = synthesised_appearance(model, facs, intensity=intensity)
+    if texture == "checkerboard":
+        image = None
     paths = export_textured_obj(mesh, model.faces, model.uv_grid, out_path,
                                 "checkerboard" if image is None else image, overwrite=overwrite)
     return paths, image is not None or texture != "model"
