@@ -31,7 +31,7 @@ from .groundtruth_steps import best_method, evaluate_chains
 from .dense import (canonical_image, pooled_table, reference_warps, sample_canonical,
                     sequence_dense_errors)
 from .model_quality import model_quality, stored_model_errors, subsample_vertices
-from .report import headline, render_report, write_table
+from .report import headline, render_report, synthesis_section, write_table
 from .sources import (METHOD_LABELS, check_methods, frame_canonical_mesh, frame_numbers,
                       has_groundtruth, missing_outputs, select_sequences,
                       step_outputs)
@@ -436,6 +436,7 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
                          model_info=model_info, missing=missing, figures=figure_files,
                          files=files, difficulty=difficulty)
     text += f"\n## Best Step-2 method\n\n{best[1]}\n" + gt_section
+    text += synthesis_section(store, model_name if model_name in models else None, with_truth, out)
     report_path = out / "report.md"
     report_path.write_text(text)
     _phase_done(bar, "write", time.perf_counter() - phase,

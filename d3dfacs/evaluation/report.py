@@ -309,3 +309,48 @@ def render_seeds_report(tables: Mapping[str, pd.DataFrame], *, stores: Sequence[
         markdown_table(tables["difficulty_seeds"], 3),
         "## Files", "\n".join(f"- `{name}`" for name in files)]
     return "\n\n".join(b.rstrip("\n") for b in blocks) + "\n"
+
+
+SYNTHESIS_NOTE = (
+    "For each AU combination coded at a peak frame, the model's AU-driven synthesis (shape "
+    "and texture from the AU basis) against the sequences' registered peak frames (the "
+    "Procrustes-aligned registered mesh of Steps 4-5 and the registered texture, covered "
+    "pixels only; not the generator's canonical surface, which has no vertex "
+    "correspondence with the model), beside the model's mean face. `mesh_error_mm`: mean "
+    "per-vertex distance after a rigid alignment; `texture_rms_grey`: RMS over covered "
+    "entries, 8-bit levels. Both are dominated by the subject's identity, which no AU code "
+    "carries; `mesh_change_error_mm` and `texture_change_rms_grey` compare the "
+    "peak-minus-neutral change instead (the mean face predicts none). In-sample when the "
+    "model was trained on these sequences.")
+
+
+def synthesis_section(store, model_name: "str | None", sequences: pd.DataFrame,
+                      out_dir: "str | os.PathLike") -> str:
+    """The report's "AU-driven synthesis" section (markdown, starting with a
+    blank line), writing ``synthesis.csv``/``.parquet`` and ``synthesis.png``
+    into ``out_dir``; a one-line note when there is no model with an AU basis.
+
+    See :func:`d3dfacs.evaluation.synthesis.synthesis_scores`.
+    """
+    from ..errors import ParameterError
+    from .synthesis import synthesis_figure, synthesis_scores
+
+    title = "\n## AU-driven synthesis against the true peaks\n\n"
+    if model_name is None:
+        return title + "No model evaluated.\n"
+    try:
+        table, truths = synthesis_scores(store, model_name, sequences)
+    except ParameterError as exc:
+        return title + f"Not scored: {exc}.\n"
+    if table.empty:
+        return title + f"Model `{model_name}`: no peak frame with an AU combination it knows.\n"
+    files = [os.path.basename(p) for p in write_table(table, out_dir, "synthesis").values()]
+    figure = synthesis_figure(store, model_name, truths, Path(out_dir) / "synthesis.png")
+    blocks = [f"Model `{model_name}`. " + SYNTHESIS_NOTE, markdown_table(table, 2)]
+    if figure:
+        blocks.append("Synthesised faces beside a true (registered) peak of the same "
+                      "combination, rendered frontally with their textures, and the two UV "
+                      "textures: ![synthesis](synthesis.png)")
+    blocks.append("Files: " + ", ".join(f"`{name}`" for name in files + (
+        ["synthesis.png"] if figure else [])))
+    return title + "\n\n".join(blocks) + "\n"
