@@ -13,7 +13,7 @@ from d3dfacs.model.texture import model_texture_image, uv_texture_samples
 from d3dfacs.registration.track import register_to_template
 from d3dfacs.synth.correspondence import REFERENCE, anatomical_params
 from d3dfacs.synth.face import LANDMARK_NAMES, landmark_params, make_subject
-from d3dfacs.model.api import open_model
+from d3dfacs.model.api import open_model, synthesised_appearance
 from d3dfacs.transforms.views import open_output
 
 
@@ -137,7 +137,9 @@ def test_synthesise_writes_the_texture_model_and_trimesh_loads_it(pipeline_store
     assert {p.suffix for p in tmp_path.iterdir()} == {".obj", ".mtl", ".png"}
     mesh = trimesh.load(out, process=False)
     loaded = np.asarray(mesh.visual.material.image.convert("RGB"))
-    np.testing.assert_array_equal(loaded, image)
+    # The PNG is the AU-driven texture (face pixels outside the model's
+    # region take the nearest face colour), not the mean texture.
+    np.testing.assert_array_equal(loaded, synthesised_appearance(model, "12+10")[1])
 
 
 @pytest.mark.parametrize("argv", [["run", "{url}", "no_such_step"],
