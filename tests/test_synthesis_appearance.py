@@ -158,3 +158,18 @@ def test_report_section_writes_the_table_and_the_figure(store, tmp_path):
     assert (tmp_path / "synthesis.csv").exists()
     assert "No model evaluated" in synthesis_section(store, None, store.table("sequences"),
                                                      tmp_path)
+
+
+def test_vertex_colours_bake_into_a_uv_image_without_black_pixels():
+    from d3dfacs.model.export import vertex_colour_texture
+    uv = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    colours = np.array([[200, 0, 0], [0, 200, 0], [0, 0, 200], [100, 100, 100]], float)
+    image = vertex_colour_texture(uv, faces, colours, (64, 64))
+    assert not (image == 0).all(axis=2).any()
+    # A pixel at a vertex's UV shows that vertex's colour (t upward: row = (1 - t) rows).
+    np.testing.assert_allclose(image[int(0.9 * 64) - 1, int(0.1 * 64) + 1], [200, 0, 0], atol=12)
+    np.testing.assert_allclose(image[int(0.1 * 64) + 1, int(0.9 * 64) - 1], [0, 0, 200], atol=12)
+    # Outside the UV square (the image's bottom-left corner, nearest vertex 0):
+    # the nearest inside colour, not black.
+    np.testing.assert_allclose(image[63, 0], [200, 0, 0], atol=6)

@@ -27,7 +27,8 @@ def configure(parser) -> None:
     add_overwrite_argument(parser, "--out (the .obj, .mtl and .png)")
     parser.add_argument("--texture", choices=("model", "checkerboard"), default="model",
                         help="the PNG: the UV texture synthesised from the AUs (default; a "
-                             "model without a UV texture model falls back to the checkerboard) "
+                             "model without a texture model falls back to the checkerboard; per-vertex "
+                             "colours are baked into a UV image) "
                              "or a checkerboard showing the surface's stretch")
 
 
@@ -37,5 +38,5 @@ def run(args) -> int:
                                      intensity=args.intensity, texture=args.texture,
                                      overwrite=args.overwrite)
     print("wrote " + ", ".join(paths.values())
-          + ("" if textured else " (the model has no UV texture model: checkerboard)"))
+          + ("" if textured else " (the model has no texture model: checkerboard)"))
     return 0

@@ -116,16 +116,19 @@ def synthesised_appearance(model: MorphableModel, facs, *, intensity: float = 1.
         synthesised from the AUs, False when it is the mean texture (a model
         built before AU texture displacements were learnt).
     """
+    from .export import vertex_colour_texture
     from .texture import fill_outside_region
     mesh = model.synthesise(facs, intensity=intensity)
-    if model.texture is None or len(model.texture_shape) != 3:
+    if model.texture is None:
         return mesh, None, False
-    region = np.any(model.texture.mean.reshape(model.texture_shape) != 0, axis=2)
     driven = model.au_basis is not None and model.au_basis.has_texture
     texture = (model.synthesise_texture(facs, intensity=intensity) if driven
                else model.texture.mean.reshape(model.texture_shape))
     if not np.isfinite(texture).all():
         raise ParameterError(f"synthesised texture of {str(facs)!r} is not finite")
+    if len(model.texture_shape) != 3:  # per-vertex colours: baked into a UV image
+        return mesh, vertex_colour_texture(model.uv_grid, model.faces, texture), driven
+    region = np.any(model.texture.mean.reshape(model.texture_shape) != 0, axis=2)
     image = np.clip(np.rint(texture), 0, 255).astype(np.uint8)
     # Outside the model's face the texture is 0: give those pixels the nearest
     # face colour so no triangle at the face's edge samples black.
@@ -161,7 +164,7 @@ def synthesise_obj(store, model_name: str, facs, out_path, *, intensity: float =
     (paths, textured)
         ``paths`` as :func:`d3dfacs.model.export_textured_obj`; ``textured``
         is False when ``texture="model"`` fell back to the checkerboard (the
-        model has no UV texture model).
+        model has no texture model).
     """
     from .export import export_textured_obj, textured_obj_paths
     if texture not in ("model", "checkerboard"):

@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import ParameterError
 from ..runtime.outdir import staged_files
 
-__all__ = ["checkerboard", "textured_obj_paths", "export_textured_obj"]
+__all__ = ["checkerboard", "textured_obj_paths", "export_textured_obj", "vertex_colour_texture"]
 
 
 def checkerboard(shape: tuple[int, int] = (512, 512), squares: int = 16) -> np.ndarray:
@@ -21,6 +21,40 @@ def checkerboard(shape: tuple[int, int] = (512, 512), squares: int = 16) -> np.n
     c = (np.arange(cols) * squares // cols)[None, :]
     board = np.where((r + c) % 2 == 0, 235, 20).astype(np.uint8)
     return np.repeat(board[:, :, None], 3, axis=2)
+
+
+def vertex_colour_texture(uv: np.ndarray, faces: np.ndarray, colours: np.ndarray,
+                          shape: tuple[int, int] = (512, 512)) -> np.ndarray:
+    """Per-vertex colours baked into a UV texture image, for the OBJ's PNG.
+
+    Each pixel inside a UV triangle takes the barycentric blend of its
+    corners' colours; pixels outside every triangle take the nearest
+    inside one, so bilinear lookups at the mesh's edge never sample black.
+
+    Parameters
+    ----------
+    uv : (n, 2) float array, OBJ ``s, t`` (t upward)
+    faces : (f, 3) int array
+    colours : (n, 3) float array, 0-255
+    shape : (rows, cols)
+
+    Returns
+    -------
+    (rows, cols, 3) uint8 RGB
+    """
+    from ..geometry.raster import interpolate, rasterise_faces
+    from .texture import fill_outside_region
+
+    rows, cols = int(shape[0]), int(shape[1])
+    uv = np.asarray(uv, np.float64)
+    px = np.stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5], axis=1)
+    face_index, bary = rasterise_faces(px, faces, (rows, cols))
+    if not (face_index >= 0).any():
+        raise ParameterError("vertex_colour_texture: no UV triangle covers a pixel")
+    image = interpolate(face_index, bary, faces, np.asarray(colours, np.float64),
+                        dtype=np.float64)
+    image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    return fill_outside_region(image, face_index >= 0)
 
 
 def textured_obj_paths(out_path: "str | os.PathLike") -> dict[str, str]:
