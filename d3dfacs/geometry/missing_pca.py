@@ -188,18 +188,17 @@ def em_pca(blocks, missing, *, n_components: int | None = None,
     with tempfile.TemporaryDirectory(prefix="d3dfacs-empca-", dir=scratch) as folder:
         completed = np.lib.format.open_memmap(f"{folder}/completed.npy", mode="w+",
                                               dtype=np.float32, shape=(n, d))
-        pca, changes = None, []
-        for iteration in range(1, n_em + 1):
-            change = _e_step(reader, missing_reader, completed, pca, mean, first=iteration == 1)
+        pca, changes, m_steps = None, [], 0
+        while m_steps < n_em:
+            change = _e_step(reader, missing_reader, completed, pca, mean, first=pca is None)
             if change is not None:
                 changes.append(change)
-                log.info("EM-PCA iteration %d: imputed entries moved %.4g RMS", iteration, change)
+                log.info("EM-PCA iteration %d: imputed entries moved %.4g RMS", m_steps, change)
                 if change < tol:
                     break
             pca = streaming_pca(_counted(_sized(completed, block_size), on_block, done), **options)
-        result = MissingPCAResult(pca, iteration if change is None or change >= tol
-                                  else iteration - 1, changes, n_missing / (n * d))
-    return result
+            m_steps += 1
+    return MissingPCAResult(pca, m_steps, changes, n_missing / (n * d))
 
 
 def _e_step(reader, missing_reader, completed, pca, mean, *, first: bool) -> float | None:

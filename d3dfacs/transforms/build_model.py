@@ -33,7 +33,7 @@ from ..model.storage import load_model, save_model
 from ..model.linear import LinearModel
 from ..model.texture import texture_region, texture_size, uv_texture_missing, uv_texture_samples
 from ..runtime.progress import bar_callback, progress_bar
-from ..geometry.missing_pca import em_pca, impute_rows
+from ..geometry.missing_pca import em_pca, impute_rows, missing_flags
 from ..geometry.pca import concatenated_blocks
 from ..model.api import open_model  # noqa: F401 (re-exported: its old home)
 from .base import (AGGREGATE_ID, AggregateTransform, OutputSpec, Param,
@@ -168,9 +168,7 @@ def _texture_parameters(model, pca, colours, missing) -> np.ndarray:
     (missing ones imputed by the model, then projected: eq. 4)."""
     rows = np.asarray(colours[:], np.float32)
     rows = rows.reshape(len(rows), -1)
-    flags = np.asarray(missing[:], bool).reshape(len(rows), -1)
-    if flags.shape[1] != rows.shape[1]:
-        flags = np.repeat(flags, rows.shape[1] // flags.shape[1], axis=1)
+    flags = missing_flags(missing[:], len(rows), rows.shape[1])
     return model.texture.project_rows(impute_rows(rows, flags, pca, pca.mean))
 
 
