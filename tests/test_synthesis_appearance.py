@@ -173,3 +173,40 @@ def test_vertex_colours_bake_into_a_uv_image_without_black_pixels():
     # Outside the UV square (the image's bottom-left corner, nearest vertex 0):
     # the nearest inside colour, not black.
     np.testing.assert_allclose(image[63, 0], [200, 0, 0], atol=6)
+
+
+def test_the_texture_model_never_reads_the_colours_of_filled_vertices(store_family,
+                                                                       lk_model_store, tmp_path):
+    """Fault injection: scramble the colours Step 4 filled (``filled``) and
+    rebuild; a texture PCA that treats them as missing data is unchanged."""
+    from d3dfacs.names import DONE, meshes_step, procrustes_step
+    from d3dfacs.store import Store
+    from d3dfacs.testing import run_steps
+    url = store_family.copy(lk_model_store, tmp_path / "store")
+    params = {"method": "lk", "texture_source": "vertex", "name": "clean"}
+    run_steps(url, [("build_model", params)])
+    store = Store.open(url, mode="r+")
+    derived = store.table("derived")
+    done = derived["status"] == DONE
+    meshes = dict(derived[done & (derived["step"] == meshes_step("lk"))]
+                  [["sequence_id", "array_path"]].itertuples(index=False))
+    aligned = derived[done & (derived["step"] == procrustes_step("lk"))
+                      & derived["sequence_id"].isin(list(meshes))]
+    scrambled = 0
+    for sid, path in aligned[["sequence_id", "array_path"]].itertuples(index=False):
+        colours = store.open_array(f"{path}/colours")
+        filled = store.open_array(f"{meshes[sid]}/filled")[...]
+        values = colours[...]
+        values[filled] = 255 - values[filled]
+        colours[...] = values
+        scrambled += int(filled.sum())
+    assert scrambled > 0
+    run_steps(url, [("build_model", dict(params, name="scrambled"))])
+    store = Store.open(url, mode="r")
+    clean, dirty = open_model(store, "clean"), open_model(store, "scrambled")
+    assert clean.texture.n_components == dirty.texture.n_components
+    np.testing.assert_allclose(dirty.texture.mean, clean.texture.mean, atol=1e-3)
+    np.testing.assert_allclose(np.abs(dirty.texture.components @ clean.texture.components.T),
+                               np.eye(clean.texture.n_components), atol=1e-3)
+    np.testing.assert_allclose(dirty.synthesise_texture("12"), clean.synthesise_texture("12"),
+                               atol=1e-2)
