@@ -62,6 +62,9 @@ def test_em_recovers_planted_entries_and_subspace_far_better_than_nearest_fill()
     # change across a hole (tens of SIGMA in the 60-wide holes).
     assert em_rms < 0.5 * SIGMA, em_rms
     assert em_rms < 0.1 * nearest_rms, (em_rms, nearest_rms)
+    column_mean = np.nanmean(np.where(missing, np.nan, noisy), axis=0)
+    mean_rms = np.sqrt(np.mean((np.where(missing, column_mean, noisy) - clean)[missing] ** 2))
+    assert em_rms < 0.1 * mean_rms, (em_rms, mean_rms)
     hole = missing & ndimage.binary_erosion(missing, structure=np.ones((1, 9)))
     assert np.sqrt(np.mean((em - clean)[hole] ** 2)) < 0.5 * SIGMA
     # Subspace: the noise alone tilts even the complete data's PCA (sin ~
