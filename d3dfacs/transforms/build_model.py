@@ -149,7 +149,7 @@ def _texture_model(model, colours, missing, texture_shape, params, progress):
     with progress_bar(label, unit="block", enabled=progress) as bar:
         fit = em_pca(concatenated_blocks(colours), concatenated_blocks(missing),
                      n_components=count, max_components=256,
-                     variance_kept=None if count else params["variance_kept"],
+                     variance_kept=None if count else params["texture_variance_kept"],
                      n_em=params["texture_em_iterations"], on_block=bar_callback(bar))
     digest = hashlib.sha256(str(model.provenance.get("fingerprint", "")).encode())
     digest.update(np.ascontiguousarray(fit.pca.mean).tobytes())
@@ -226,7 +226,8 @@ class BuildModel(AggregateTransform):
 
 TRANSFORM = BuildModel(
     # 3: the model's arrays with crc32c; 4: b_shape in mm, b_texture in colour levels;
-    # 5: texture EM-PCA (uncovered/filled entries missing), AU texture displacements
+    # 5: texture EM-PCA (uncovered/filled entries missing), AU texture displacements,
+    # texture_variance_kept
     name="build_model", version="5",
     description="Build the named PCA shape and texture model; parameterise every sequence.",
     params=(
@@ -241,6 +242,12 @@ TRANSFORM = BuildModel(
               help="the registered UV texture image (eq. 3) or the meshes' per-vertex colours"),
         Param("texture_rows", int, 128, minimum=8, maximum=4096,
               help="with texture_source=uv: rows of the texture model's UV image"),
+        # Identity (skin, hair) holds ~90% of the texture variance, so keeping 98%
+        # left 4 components on the pipeline corpus and lost the AUs' wrinkles
+        # (synthesised textures barely moved); 99.9% kept 83 and halved the error
+        # of the synthesised peak-minus-neutral texture change.
+        Param("texture_variance_kept", float, 0.999, minimum=0.01, maximum=1.0,
+              help="with n_components=0: share of the texture variance to keep"),
         Param("texture_em_iterations", int, 8, minimum=1, maximum=100,
               help="most EM-PCA iterations of the texture model (each one PCA; uncovered "
                    "pixels or filled vertices are missing data)"),
