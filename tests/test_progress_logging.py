@@ -148,7 +148,7 @@ def test_procrustes_and_build_model_report_progress_and_io(model_copy):
     done = _cli("run", model_copy, "build_model", "--param", "method=lk", "--force", "-v")
     derived = Store.open(model_copy).table("derived")
     rows = derived[(derived["step"] == "model_default") & (derived["sequence_id"] != "*")]
-    for label in ("build_model default: shape PCA", "build_model default: texture PCA"):
+    for label in ("build_model default: shape PCA", "build_model default: texture EM-PCA"):
         _reached_total(done.stderr, label)
     assert _reached_total(done.stderr, "build_model default: parameterise") == len(rows)
     for written in rows["array_path"]:

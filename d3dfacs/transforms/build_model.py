@@ -151,6 +151,9 @@ def _texture_model(model, colours, missing, texture_shape, params, progress):
                      n_components=count, max_components=256,
                      variance_kept=None if count else params["texture_variance_kept"],
                      n_em=params["texture_em_iterations"], on_block=bar_callback(bar))
+        # EM's pass count is known only at the end: the bar ends at what it read
+        bar.total = bar.n
+        bar.refresh()
     digest = hashlib.sha256(str(model.provenance.get("fingerprint", "")).encode())
     digest.update(np.ascontiguousarray(fit.pca.mean).tobytes())
     digest.update(np.float64(fit.pca.total_variance).tobytes())
