@@ -20,22 +20,27 @@ from d3dfacs.testing import (LK_MODEL_CHAIN, PIPELINE_CORPUS, PIPELINE_STEPS, RE
 SLOW_FIXTURES = {"pipeline_corpus", "pipeline_store", "s3", "cluster", "browser"}
 
 
-#: Session stores that take minutes to build: every test that needs one runs
-#: on the same pytest-xdist worker, so each is built once per run.
-PIPELINE_FIXTURES = {"pipeline_corpus", "pipeline_store"}
+#: Session stores that take seconds to minutes to build, and the pytest-xdist
+#: group of the tests that need each (the first that applies): a group runs on
+#: one worker, so each store is built once per run.
+SHARED_STORE_GROUPS = (({"pipeline_corpus", "pipeline_store"}, "pipeline"),
+                       ({"lk_model_store"}, "lk_model"),
+                       ({"reference_store"}, "reference"))
 
 
 def pytest_collection_modifyitems(config, items):
     """Mark every test that needs a :data:`SLOW_FIXTURES` fixture ``slow``, so
     that ``pytest -m "not slow"`` (the fast tier) never builds one; and give
     each test its pytest-xdist group (``--dist loadgroup``, pyproject's
-    addopts): the pipeline stores' tests one group, every other test its
-    module's, so that module fixtures are built once, on one worker."""
+    addopts): the tests of each :data:`SHARED_STORE_GROUPS` store one group,
+    every other test its module's, so that each session store and each
+    module fixture is built once, on one worker."""
     for item in items:
         names = set(getattr(item, "fixturenames", ()))
         if SLOW_FIXTURES & names:
             item.add_marker(pytest.mark.slow)
-        group = "pipeline" if PIPELINE_FIXTURES & names else item.nodeid.split("::")[0]
+        group = next((g for fixtures, g in SHARED_STORE_GROUPS if fixtures & names),
+                     item.nodeid.split("::")[0])
         item.add_marker(pytest.mark.xdist_group(group))
 
 
