@@ -22,6 +22,19 @@ DEMO_FEATURES = f"model:{AU_MODEL}@neutral"
 #: the same classifier and the same folds.
 COMPARISON_FEATURES = "landmarks:aam_tps@neutral"
 
+#: The default demo's size: fewer frames per sequence and smaller UV maps
+#: than ``full`` (the demo's size before 0.2.1), so first contact takes
+#: minutes. Every subject, sequence, AU, peak and annotated frame stays, so
+#: every step, report section, split and baseline is produced; per-frame
+#: work (every Step-2 method, the meshes) scales with frames, and the 3D
+#: images and dense flow with pixels. A preset with smaller UV maps
+#: (``tiny``) keeps its own.
+DEMO_FRAMES = 12
+DEMO_RESOLUTION = (256, 320)
+#: ``full``: the size the demo had before (18 frames of the preset's UV maps,
+#: 512x640 for ``small``).
+FULL_FRAMES = 18
+
 
 @dataclass
 class DemoResult:
@@ -51,6 +64,51 @@ def build_au_model(store, *, workers: int = 2, progress: bool = False):
                workers=workers, progress=progress)
 
 
+def demo_size(preset: str = "small", full: bool = False) -> dict:
+    """The synth overrides of the demo's corpus: ``n_frames`` and
+    ``resolution`` (rows, cols), :data:`DEMO_FRAMES` and
+    :data:`DEMO_RESOLUTION` (at most the preset's own, per axis), or with
+    ``full`` :data:`FULL_FRAMES` and the preset's UV maps."""
+    from .synth.presets import get_preset
+    native = get_preset(preset).resolution
+    if full:
+        return {"n_frames": FULL_FRAMES, "resolution": tuple(native)}
+    return {"n_frames": DEMO_FRAMES,
+            "resolution": tuple(min(a, b) for a, b in zip(DEMO_RESOLUTION, native))}
+
+
+def describe_size(preset: str, size: dict) -> str:
+    """One line for the demo's output: its corpus size, and what that
+    shrinks against the full demo."""
+    full = demo_size(preset, full=True)
+    (rows, cols), (full_rows, full_cols) = size["resolution"], full["resolution"]
+    line = f"demo size: {size['n_frames']} frames per sequence, {rows}x{cols} UV maps"
+    if (size["n_frames"], (rows, cols)) == (full["n_frames"], (full_rows, full_cols)):
+        return line + " (the full demo)"
+    return line + (f" (the full demo, --full: {full['n_frames']} frames, "
+                   f"{full_rows}x{full_cols}; same subjects, sequences and AUs)")
+
+
+def _check_existing_corpus(raw_dir: Path, preset: str, size: dict) -> None:
+    """Refuse to reuse a corpus of another size than asked for (a rerun with
+    ``--full`` into the default demo's folder would silently keep it)."""
+    import json
+    from .errors import ParameterError
+    from .synth.presets import get_preset
+    manifest_path = raw_dir / "groundtruth" / "manifest.json"
+    if not manifest_path.exists():
+        return
+    manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    frames = manifest["overrides"].get("n_frames") or get_preset(manifest["preset"]).n_frames
+    found = (manifest["preset"], frames, tuple(manifest["resolution"]))
+    asked = (preset, size["n_frames"], tuple(size["resolution"]))
+    if found != asked:
+        raise ParameterError(f"demo: {manifest_path} is a corpus of preset {found[0]!r}, "
+                             f"{found[1]} frames, {found[2][0]}x{found[2][1]}, not the "
+                             f"{asked[0]!r}, {asked[1]} frames, {asked[2][0]}x{asked[2][1]} "
+                             f"asked for; use another --out or remove that folder")
+
+
 def _timed(result: DemoResult, label: str, func, *args, **kwargs):
     print(f"\n== {label}", flush=True)
     started = time.perf_counter()
@@ -61,7 +119,7 @@ def _timed(result: DemoResult, label: str, func, *args, **kwargs):
 
 def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", seed: int = 0,
              workers: int | None = None, progress: bool = True, difficulty: str = "paper",
-             **synth_overrides) -> DemoResult:
+             full: bool = False, **synth_overrides) -> DemoResult:
     """Synthesise a corpus, ingest it, and run the pipeline on it.
 
     Parameters
@@ -77,8 +135,13 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         mechanisms of real captures, by default.
     workers : int
         Local worker processes for ingest and transforms.
+    full : bool
+        The full-size corpus (:func:`demo_size`): :data:`FULL_FRAMES` frames
+        per sequence at the preset's UV map size, instead of the default
+        :data:`DEMO_FRAMES` frames at :data:`DEMO_RESOLUTION`.
     synth_overrides
-        Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``, ...).
+        Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``,
+        ``resolution``, ...); they win over the size ``full`` picks.
     """
     from .splits.baseline import run_baseline
     from .evaluation import evaluate
@@ -90,6 +153,9 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
 
     out_dir = Path(out_dir)
     result = DemoResult(out_dir / "raw", str(out_dir / "store"))
+    synth_overrides = {**demo_size(preset, full), **synth_overrides}
+    print(describe_size(preset, synth_overrides), flush=True)
+    _check_existing_corpus(result.raw_dir, preset, synth_overrides)
     if not (result.raw_dir / "facs_coding.csv").exists():
         _timed(result, f"synth ({preset}, {difficulty})", generate_corpus, result.raw_dir,
                preset=preset, seed=seed, progress=progress, workers=workers,

@@ -5,19 +5,32 @@ NAME = "demo"
 ORDER = 1
 HELP = "Run the main job on a synthetic corpus: synth, ingest, the pipeline steps, a summary."
 EXAMPLES = """
-  d3dfacs demo                          # small preset into ./d3dfacs-demo
+  d3dfacs demo                          # small preset, shrunk: 12 frames, 256x320 UV maps
+  d3dfacs demo --full --out d3dfacs-demo-full   # the full size: 18 frames, 512x640
   d3dfacs demo --out /tmp/demo --preset tiny
-  d3dfacs demo --frames 26              # the small preset's full sequences
+  d3dfacs demo --frames 26 --out d3dfacs-demo-26   # another length per sequence
+
+The default demo has every subject, sequence, AU, method, report section,
+split and baseline of --full; it shrinks only the frames per sequence (the
+same motion, sampled more coarsely) and the UV maps (textures and 3D images
+at half the rows and columns), so it takes minutes on 2 cores. A rerun into
+a folder holding a corpus of another size is refused (use another --out).
 """
 
 
 def configure(parser) -> None:
+    from ..demo import DEMO_FRAMES, DEMO_RESOLUTION, FULL_FRAMES
+    rows, cols = DEMO_RESOLUTION
     parser.add_argument("--out", default="d3dfacs-demo", help="output folder (default ./d3dfacs-demo)")
     parser.add_argument("--preset", default="small", help="synthetic preset (default small)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--frames", type=int, default=18,
-                        help="frames per sequence (default 18, so the whole demo takes "
-                             "minutes on 2 cores; the small preset itself has 26)")
+    parser.add_argument("--full", action="store_true",
+                        help=f"full size: {FULL_FRAMES} frames per sequence at the preset's UV "
+                             f"maps (512x640 for small) instead of {DEMO_FRAMES} frames at "
+                             f"{rows}x{cols}")
+    parser.add_argument("--frames", type=int, default=None,
+                        help=f"frames per sequence (default {DEMO_FRAMES}, or {FULL_FRAMES} "
+                             f"with --full)")
     parser.add_argument("--workers", type=int, default=None,
                         help="worker processes (default: in process for small jobs, else 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -27,7 +40,7 @@ def run(args) -> int:
     from ..demo import run_demo
     overrides = {"n_frames": args.frames} if args.frames else {}
     result = run_demo(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
-                      progress=not args.quiet, **overrides)
+                      progress=not args.quiet, full=args.full, **overrides)
     print("\n== summary")
     from ..store import Store
     from ..transforms.provenance import status
