@@ -41,9 +41,13 @@ class DemoResult:
     raw_dir: Path
     store_url: str
     timings_s: dict[str, float] = field(default_factory=dict)
+    #: CPU seconds per stage (user + system, this process and its workers).
+    cpu_s: dict[str, float] = field(default_factory=dict)
     splits_dir: Path | None = None
     protocol: str = ""
     reports: dict[str, object] = field(default_factory=dict)
+    #: What the corpus was made with: the one line of :func:`describe_size`.
+    size: str = ""
 
 
 def splits_protocol(subjects) -> tuple[str, int]:
@@ -109,11 +113,26 @@ def _check_existing_corpus(raw_dir: Path, preset: str, size: dict) -> None:
                              f"asked for; use another --out or remove that folder")
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU of this process and its finished children (the
+    worker pools a stage starts and joins), s."""
+    try:
+        import resource
+    except ImportError:                 # not on Windows: this process only
+        return time.process_time()
+    own, children = (resource.getrusage(who) for who in (resource.RUSAGE_SELF,
+                                                         resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def _timed(result: DemoResult, label: str, func, *args, **kwargs):
+    # CPU beside wall: on a shared machine the wall time says more about the
+    # load than about the demo.
     print(f"\n== {label}", flush=True)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), _cpu_seconds()
     value = func(*args, **kwargs)
     result.timings_s[label] = time.perf_counter() - started
+    result.cpu_s[label] = _cpu_seconds() - cpu_started
     return value
 
 
@@ -154,7 +173,8 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
     out_dir = Path(out_dir)
     result = DemoResult(out_dir / "raw", str(out_dir / "store"))
     synth_overrides = {**demo_size(preset, full), **synth_overrides}
-    print(describe_size(preset, synth_overrides), flush=True)
+    result.size = describe_size(preset, synth_overrides)
+    print(result.size, flush=True)
     _check_existing_corpus(result.raw_dir, preset, synth_overrides)
     if not (result.raw_dir / "facs_coding.csv").exists():
         _timed(result, f"synth ({preset}, {difficulty})", generate_corpus, result.raw_dir,

@@ -94,15 +94,17 @@ def demo_dir(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_every_readme_snippet_runs_after_the_demo_and_again(demo_dir):
+def test_every_readme_snippet_runs_after_the_demo_and_the_shell_ones_again(demo_dir):
     blocks = [(language, line, code)
               for language, line, code in fenced_blocks(README.read_text(encoding="utf-8"))
               if language in RUN_LANGUAGES]
     env = _environment()
     failures = []
-    # Twice: a rerun must not clash with the folders the first run wrote.
-    for attempt in ("first run", "rerun"):
-        for language, line, code in blocks:
+    # The shell blocks (the ones writing folders) twice: a rerun must not
+    # clash with what the first run wrote.
+    rerun = [block for block in blocks if block[0] == "bash"]
+    for attempt, run in (("first run", blocks), ("rerun", rerun)):
+        for language, line, code in run:
             done = _run_block(language, code, demo_dir, env)
             if done.returncode != 0:
                 first = code.strip().splitlines()[0]

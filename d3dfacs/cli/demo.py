@@ -49,6 +49,7 @@ def run(args) -> int:
     print(f"store: {result.store_url}")
     print(f"{sequences['subject'].nunique()} subjects, {len(sequences)} sequences, "
           f"{int(sequences['n_frames'].sum())} frames")
+    print(result.size)
     table = status(store)
     print(table.pivot_table(index="step", columns="state", values="sequence_id",
                             aggfunc="count", fill_value=0).to_string())
@@ -66,8 +67,10 @@ def run(args) -> int:
     comparison = result.reports["comparison"].set_index("au").loc["mean"]
     print(f"the same splits on {COMPARISON_FEATURES}: mean F1 {comparison['f1']:.3f}, "
           f"AUC {comparison['auc']:.3f}")
-    print("\ntime per stage:")
+    width = max(map(len, [*result.timings_s, "time per stage:"])) + 2
+    print(f"\n{'time per stage:':<{width}} {'wall':>7}   {'CPU':>7}")
     for label, seconds in result.timings_s.items():
-        print(f"  {label:<26} {seconds:7.1f} s")
-    print(f"  {'total':<26} {sum(result.timings_s.values()):7.1f} s")
+        print(f"  {label:<{width - 2}} {seconds:7.1f} s {result.cpu_s[label]:7.1f} s")
+    print(f"  {'total':<{width - 2}} {sum(result.timings_s.values()):7.1f} s "
+          f"{sum(result.cpu_s.values()):7.1f} s")
     return 0
