@@ -23,16 +23,17 @@ DEMO_FEATURES = f"model:{AU_MODEL}@neutral"
 COMPARISON_FEATURES = "landmarks:aam_tps@neutral"
 
 #: The default demo's size: fewer frames per sequence and smaller UV maps
-#: than ``full`` (the demo's size before 0.2.1), so first contact takes
-#: minutes. Every subject, sequence, AU, peak and annotated frame stays, so
-#: every step, report section, split and baseline is produced; per-frame
-#: work (every Step-2 method, the meshes) scales with frames, and the 3D
-#: images and dense flow with pixels. A preset with smaller UV maps
+#: than ``full`` (the size the demo had in 0.2.0), so first contact takes
+#: minutes. The synth resamples each sequence's whole motion to its frames,
+#: so every subject, sequence, AU, coded peak and annotated frame stays, and
+#: every step, report section, split and baseline is produced. Most of the
+#: demo's CPU is per frame (the five Step-2 methods, the meshes, the
+#: evaluation), so the frames are the main saving; half the rows and columns
+#: (3D images, flow, textures) save the rest. A preset with smaller UV maps
 #: (``tiny``) keeps its own.
-DEMO_FRAMES = 12
+DEMO_FRAMES = 8
 DEMO_RESOLUTION = (256, 320)
-#: ``full``: the size the demo had before (18 frames of the preset's UV maps,
-#: 512x640 for ``small``).
+#: ``full``: 18 frames at the preset's UV maps (512x640 for ``small``).
 FULL_FRAMES = 18
 
 

@@ -1,12 +1,16 @@
 """``d3dfacs demo``: the main job on the built-in synthetic corpus."""
 from __future__ import annotations
 
+from ..demo import DEMO_FRAMES, DEMO_RESOLUTION, FULL_FRAMES
+
+_ROWS, _COLS = DEMO_RESOLUTION
+
 NAME = "demo"
 ORDER = 1
 HELP = "Run the main job on a synthetic corpus: synth, ingest, the pipeline steps, a summary."
-EXAMPLES = """
-  d3dfacs demo                          # small preset, shrunk: 12 frames, 256x320 UV maps
-  d3dfacs demo --full --out d3dfacs-demo-full   # the full size: 18 frames, 512x640
+EXAMPLES = f"""
+  d3dfacs demo                          # small preset, shrunk: {DEMO_FRAMES} frames, {_ROWS}x{_COLS} UV maps
+  d3dfacs demo --full --out d3dfacs-demo-full   # the full size: {FULL_FRAMES} frames, 512x640
   d3dfacs demo --out /tmp/demo --preset tiny
   d3dfacs demo --frames 26 --out d3dfacs-demo-26   # another length per sequence
 
@@ -19,15 +23,13 @@ a folder holding a corpus of another size is refused (use another --out).
 
 
 def configure(parser) -> None:
-    from ..demo import DEMO_FRAMES, DEMO_RESOLUTION, FULL_FRAMES
-    rows, cols = DEMO_RESOLUTION
     parser.add_argument("--out", default="d3dfacs-demo", help="output folder (default ./d3dfacs-demo)")
     parser.add_argument("--preset", default="small", help="synthetic preset (default small)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--full", action="store_true",
                         help=f"full size: {FULL_FRAMES} frames per sequence at the preset's UV "
                              f"maps (512x640 for small) instead of {DEMO_FRAMES} frames at "
-                             f"{rows}x{cols}")
+                             f"{_ROWS}x{_COLS}")
     parser.add_argument("--frames", type=int, default=None,
                         help=f"frames per sequence (default {DEMO_FRAMES}, or {FULL_FRAMES} "
                              f"with --full)")
