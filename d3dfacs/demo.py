@@ -22,18 +22,17 @@ DEMO_FEATURES = f"model:{AU_MODEL}@neutral"
 #: the same classifier and the same folds.
 COMPARISON_FEATURES = "landmarks:aam_tps@neutral"
 
-#: The default demo's size: fewer frames per sequence and smaller UV maps
-#: than ``full`` (the size the demo had in 0.2.0), so first contact takes
-#: minutes. The synth resamples each sequence's whole motion to its frames,
-#: so every subject, sequence, AU, coded peak and annotated frame stays, and
-#: every step, report section, split and baseline is produced. Most of the
-#: demo's CPU is per frame (the five Step-2 methods, the meshes, the
-#: evaluation), so the frames are the main saving; half the rows and columns
-#: (3D images, flow, textures) save the rest. A preset with smaller UV maps
-#: (``tiny``) keeps its own.
+#: The default demo's frames per sequence: fewer than ``full`` (the size
+#: the demo had in 0.2.0), so first contact takes minutes. The synth
+#: resamples each sequence's whole motion to its frames, so every subject,
+#: sequence, AU, coded peak and annotated frame stays, and every step,
+#: report section, split and baseline is produced. Most of the demo's CPU is
+#: per frame (the five Step-2 methods, the meshes, the evaluation). The UV
+#: maps keep the preset's size: at half the rows and columns the CPU fell by
+#: an eighth only, while the evaluation's ranking of the methods and the AU
+#: baseline moved (8 frames did not move them against 10).
 DEMO_FRAMES = 8
-DEMO_RESOLUTION = (256, 320)
-#: ``full``: 18 frames at the preset's UV maps (512x640 for ``small``).
+#: ``full``: 18 frames per sequence.
 FULL_FRAMES = 18
 
 
@@ -70,16 +69,12 @@ def build_au_model(store, *, workers: int = 2, progress: bool = False):
 
 
 def demo_size(preset: str = "small", full: bool = False) -> dict:
-    """The synth overrides of the demo's corpus: ``n_frames`` and
-    ``resolution`` (rows, cols), :data:`DEMO_FRAMES` and
-    :data:`DEMO_RESOLUTION` (at most the preset's own, per axis), or with
-    ``full`` :data:`FULL_FRAMES` and the preset's UV maps."""
+    """The synth overrides of the demo's corpus: ``n_frames``
+    (:data:`DEMO_FRAMES`, or :data:`FULL_FRAMES` with ``full``) and the
+    preset's UV map ``resolution`` (rows, cols)."""
     from .synth.presets import get_preset
-    native = get_preset(preset).resolution
-    if full:
-        return {"n_frames": FULL_FRAMES, "resolution": tuple(native)}
-    return {"n_frames": DEMO_FRAMES,
-            "resolution": tuple(min(a, b) for a, b in zip(DEMO_RESOLUTION, native))}
+    return {"n_frames": FULL_FRAMES if full else DEMO_FRAMES,
+            "resolution": tuple(get_preset(preset).resolution)}
 
 
 def describe_size(preset: str, size: dict) -> str:
@@ -157,8 +152,7 @@ def run_demo(out_dir: str | Path = "d3dfacs-demo", *, preset: str = "small", see
         Local worker processes for ingest and transforms.
     full : bool
         The full-size corpus (:func:`demo_size`): :data:`FULL_FRAMES` frames
-        per sequence at the preset's UV map size, instead of the default
-        :data:`DEMO_FRAMES` frames at :data:`DEMO_RESOLUTION`.
+        per sequence instead of the default :data:`DEMO_FRAMES`.
     synth_overrides
         Passed to :func:`d3dfacs.synth.generate_corpus` (``n_frames``,
         ``resolution``, ...); they win over the size ``full`` picks.

@@ -1,24 +1,22 @@
 """``d3dfacs demo``: the main job on the built-in synthetic corpus."""
 from __future__ import annotations
 
-from ..demo import DEMO_FRAMES, DEMO_RESOLUTION, FULL_FRAMES
-
-_ROWS, _COLS = DEMO_RESOLUTION
+from ..demo import DEMO_FRAMES, FULL_FRAMES
 
 NAME = "demo"
 ORDER = 1
 HELP = "Run the main job on a synthetic corpus: synth, ingest, the pipeline steps, a summary."
 EXAMPLES = f"""
-  d3dfacs demo                          # small preset, shrunk: {DEMO_FRAMES} frames, {_ROWS}x{_COLS} UV maps
-  d3dfacs demo --full --out d3dfacs-demo-full   # the full size: {FULL_FRAMES} frames, 512x640
+  d3dfacs demo                          # small preset, shrunk to {DEMO_FRAMES} frames per sequence
+  d3dfacs demo --full --out d3dfacs-demo-full   # the full size: {FULL_FRAMES} frames per sequence
   d3dfacs demo --out /tmp/demo --preset tiny
   d3dfacs demo --frames 26 --out d3dfacs-demo-26   # another length per sequence
 
 The default demo has every subject, sequence, AU, method, report section,
-split and baseline of --full; it shrinks only the frames per sequence (the
-same motion, sampled more coarsely) and the UV maps (textures and 3D images
-at half the rows and columns), so it takes minutes on 2 cores. A rerun into
-a folder holding a corpus of another size is refused (use another --out).
+split and baseline of --full at the same UV map size; it shrinks only the
+frames per sequence (the same motion, sampled more coarsely), so it takes
+minutes on 2 cores. A rerun into a folder holding a corpus of another size
+is refused (use another --out).
 """
 
 
@@ -27,9 +25,8 @@ def configure(parser) -> None:
     parser.add_argument("--preset", default="small", help="synthetic preset (default small)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--full", action="store_true",
-                        help=f"full size: {FULL_FRAMES} frames per sequence at the preset's UV "
-                             f"maps (512x640 for small) instead of {DEMO_FRAMES} frames at "
-                             f"{_ROWS}x{_COLS}")
+                        help=f"full size: {FULL_FRAMES} frames per sequence instead of "
+                             f"{DEMO_FRAMES}")
     parser.add_argument("--frames", type=int, default=None,
                         help=f"frames per sequence (default {DEMO_FRAMES}, or {FULL_FRAMES} "
                              f"with --full)")
