@@ -91,6 +91,12 @@ def _neutral_surface(store, prefix: str):
 ACROSS_NICP = {"stiffness": (10.0, 5.0, 3.0, 2.0), "landmark_weights": (10.0, 5.0, 5.0, 5.0)}
 
 
+#: The last subject template -> template map, by (store, the two prefixes,
+#: lattice, shape): every sequence of a subject shares it, and the prefixes
+#: name their content, so a worker computes it once per subject, not per sequence.
+_ACROSS: dict = {}
+
+
 def _rigid3d_template_warp(inputs, params, neutral, image3d, mask, shape):
     """Step 3 with ``refine="rigid3d"``: correspondence found in 3D.
 
@@ -114,11 +120,14 @@ def _rigid3d_template_warp(inputs, params, neutral, image3d, mask, shape):
                            register_to_template(neutral, anchor, shape))
     if "subject_template" not in prefixes:
         return to_anchor
-    tpl_image3d, tpl_mask, template = _neutral_surface(store, prefixes["template"])
-    across = nonrigid_warp(tpl_image3d, tpl_mask, template, anchor_image3d, anchor_mask, anchor,
-                           register_to_template(anchor, template, shape), step_px=step_px,
-                           **ACROSS_NICP)
-    return compose(to_anchor, across)
+    key = (str(store.url), anchor_prefix, prefixes["template"], step_px, tuple(shape))
+    if key not in _ACROSS:
+        tpl_image3d, tpl_mask, template = _neutral_surface(store, prefixes["template"])
+        _ACROSS.clear()   # one subject's map at a time: sequences come subject by subject
+        _ACROSS[key] = nonrigid_warp(tpl_image3d, tpl_mask, template, anchor_image3d, anchor_mask,
+                                     anchor, register_to_template(anchor, template, shape),
+                                     step_px=step_px, **ACROSS_NICP)
+    return compose(to_anchor, _ACROSS[key])
 
 
 def _dense_template_warp(inputs, params, neutral, template, texture, mask, tps_warp):
