@@ -22,46 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from d3dfacs.registration.nicp import nicp
 from d3dfacs.registration.rigid import icp_point_to_plane
+from d3dfacs.testing import drop_disc, face_mesh, planted_deformation
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "results" / "bench_nicp.json"
-
-#: Nose, brows, eye sockets, cheeks, lips, chin: (x, y, amplitude mm, sigma mm).
-FEATURES = [(0, 5, 18, 10), (-30, 35, 5, 9), (30, 35, 5, 9), (-30, 22, -7, 10),
-            (30, 22, -7, 10), (-40, -15, 6, 14), (40, -15, 6, 14), (0, -38, 5, 7),
-            (0, -50, 4, 6), (0, -72, 8, 12)]
-
-
-def face_mesh(spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    x, y = np.meshgrid(np.arange(-70, 70 + 1e-9, spacing), np.arange(-90, 90 + 1e-9, spacing))
-    z = 50 * np.sqrt(np.clip(1 - (x / 110) ** 2 - (y / 140) ** 2, 0.05, 1))
-    for cx, cy, a, s in FEATURES:
-        z += a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
-    idx = np.arange(x.size).reshape(x.shape)
-    a, b, c, d = (idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(),
-                  idx[1:, 1:].ravel())
-    faces = np.vstack([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
-    return np.column_stack([x.ravel(), y.ravel(), z.ravel()]), faces
-
-
-def deform(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    normals = trimesh.Trimesh(v, f, process=False).vertex_normals
-    x, y, _ = v.T
-
-    def bump(cx, cy, a, s):
-        return a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
-
-    along_normal = bump(25, -30, 5, 18) + bump(-30, 10, -4, 20) + bump(0, 50, 3, 15)
-    depth = 0.6 * (bump(25, -30, 5, 30) + bump(-30, 10, -4, 30) + 3 * (x / 70) ** 2)
-    return v + along_normal[:, None] * normals + depth[:, None] * [0.0, 0.0, 1.0]
-
-
-def drop_disc(v, f, centre, radius):
-    centroid = v[f].mean(axis=1)[:, :2]
-    return f[np.linalg.norm(centroid - np.asarray(centre), axis=1) > radius]
 
 
 def errors_mm(estimate: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict:
@@ -83,7 +49,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     v, f = face_mesh(args.spacing)
-    truth = deform(v, f)
+    truth = planted_deformation(v, f)
     src_faces = drop_disc(v, f, (-25, 30), 15)
     tgt_faces = drop_disc(v, f, (20, -10), 18)
     referenced = np.isin(np.arange(len(v)), src_faces)

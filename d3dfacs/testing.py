@@ -177,3 +177,54 @@ class StoreFamily:
     def copy(source: "str | os.PathLike", dest: "str | os.PathLike") -> Path:
         """A private copy of a shared corpus or store, to modify."""
         return Path(shutil.copytree(source, dest))
+
+
+# -- planted face meshes (the rigid and non-rigid ICP tests and benchmark) --------
+
+#: Nose, brows, eye sockets, cheeks, lips, chin of :func:`face_mesh`:
+#: ``(x mm, y mm, amplitude mm, sigma mm)`` Gaussian bumps on an ellipsoid.
+FACE_FEATURES = [(0, 5, 18, 10), (-30, 35, 5, 9), (30, 35, 5, 9), (-30, 22, -7, 10),
+                 (30, 22, -7, 10), (-40, -15, 6, 14), (40, -15, 6, 14), (0, -38, 5, 7),
+                 (0, -50, 4, 6), (0, -72, 8, 12)]
+
+
+def face_mesh(spacing: float = 4.0):
+    """A 140 x 180 mm height-field face on a grid of ``spacing`` mm.
+
+    Returns
+    -------
+    vertices : (n, 3) float64 mm; faces : (f, 3) int64
+    """
+    import numpy as np
+    x, y = np.meshgrid(np.arange(-70, 70 + 1e-9, spacing), np.arange(-90, 90 + 1e-9, spacing))
+    z = 50 * np.sqrt(np.clip(1 - (x / 110) ** 2 - (y / 140) ** 2, 0.05, 1))
+    for cx, cy, a, s in FACE_FEATURES:
+        z += a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
+    idx = np.arange(x.size).reshape(x.shape)
+    a, b, c, d = (idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(),
+                  idx[1:, 1:].ravel())
+    faces = np.vstack([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    return np.column_stack([x.ravel(), y.ravel(), z.ravel()]), faces
+
+
+def drop_disc(vertices, faces, centre, radius):
+    """The faces whose centroid is outside a disc (x, y) of ``radius`` mm: a hole."""
+    import numpy as np
+    centroid = vertices[faces].mean(axis=1)[:, :2]
+    return faces[np.linalg.norm(centroid - np.asarray(centre), axis=1) > radius]
+
+
+def planted_deformation(vertices, faces):
+    """A smooth planted deformation of :func:`face_mesh`: bumps of 3-5 mm along
+    the normal, broad bumps and a bend in depth (max about 8 mm)."""
+    import numpy as np
+    import trimesh
+    normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+    x, y, _ = vertices.T
+
+    def bump(cx, cy, a, s):
+        return a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
+
+    along_normal = bump(25, -30, 5, 18) + bump(-30, 10, -4, 20) + bump(0, 50, 3, 15)
+    depth = 0.6 * (bump(25, -30, 5, 30) + bump(-30, 10, -4, 30) + 3 * (x / 70) ** 2)
+    return vertices + along_normal[:, None] * normals + depth[:, None] * [0.0, 0.0, 1.0]

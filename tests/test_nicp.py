@@ -31,25 +31,13 @@ from scipy.spatial.transform import Rotation
 from d3dfacs.errors import ParameterError
 from d3dfacs.registration.nicp import nicp
 
-from test_rigid import FEATURES, drop_disc, face_mesh
+from d3dfacs.testing import FACE_FEATURES as FEATURES
+from d3dfacs.testing import drop_disc, face_mesh, planted_deformation
 
 SPACING_MM = 4.0
 SAGITTA_MM = 0.18 * SPACING_MM ** 2 / 8           # 0.36 mm, see the module docstring
 SOURCE_HOLE = ((-25.0, 30.0), 15.0)                # an eye socket missing in the source
 TARGET_HOLE = ((20.0, -10.0), 18.0)                # a cheek missing in the target
-
-
-def planted_deformation(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Bumps of 3-5 mm along the normal, broad bumps and a bend in depth."""
-    normals = trimesh.Trimesh(v, f, process=False).vertex_normals
-    x, y, _ = v.T
-
-    def bump(cx, cy, a, s):
-        return a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
-
-    along_normal = bump(25, -30, 5, 18) + bump(-30, 10, -4, 20) + bump(0, 50, 3, 15)
-    depth = 0.6 * (bump(25, -30, 5, 30) + bump(-30, 10, -4, 30) + 3 * (x / 70) ** 2)
-    return v + along_normal[:, None] * normals + depth[:, None] * [0.0, 0.0, 1.0]
 
 
 @pytest.fixture(scope="module")

@@ -15,34 +15,11 @@ from scipy.spatial.transform import Rotation
 from d3dfacs.errors import ParameterError
 from d3dfacs.geometry.procrustes import rotation_angle_deg
 from d3dfacs.registration.rigid import icp_point_to_plane, kabsch, rigid_align
+from d3dfacs.testing import FACE_FEATURES as FEATURES, drop_disc, face_mesh
 
 #: Face-like features on a dome: (x, y, amplitude mm, sigma mm) for the
 #: nose, brows, eye sockets, cheeks, lips and chin. They make the surface
 #: rigidly unambiguous (a plain dome could spin on itself).
-FEATURES = [(0, 5, 18, 10), (-30, 35, 5, 9), (30, 35, 5, 9), (-30, 22, -7, 10),
-            (30, 22, -7, 10), (-40, -15, 6, 14), (40, -15, 6, 14), (0, -38, 5, 7),
-            (0, -50, 4, 6), (0, -72, 8, 12)]
-
-
-def face_mesh(spacing: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
-    """A 140 x 180 mm height-field face on a grid of ``spacing`` mm."""
-    x, y = np.meshgrid(np.arange(-70, 70 + 1e-9, spacing), np.arange(-90, 90 + 1e-9, spacing))
-    z = 50 * np.sqrt(np.clip(1 - (x / 110) ** 2 - (y / 140) ** 2, 0.05, 1))
-    for cx, cy, a, s in FEATURES:
-        z += a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
-    idx = np.arange(x.size).reshape(x.shape)
-    a, b, c, d = (idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(),
-                  idx[1:, 1:].ravel())
-    faces = np.vstack([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
-    return np.column_stack([x.ravel(), y.ravel(), z.ravel()]), faces
-
-
-def drop_disc(vertices, faces, centre, radius) -> np.ndarray:
-    """The faces whose centroid is outside a disc (x, y) of ``radius`` mm: a hole."""
-    centroid = vertices[faces].mean(axis=1)[:, :2]
-    return faces[np.linalg.norm(centroid - np.asarray(centre), axis=1) > radius]
-
-
 def planted(angle_deg: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
