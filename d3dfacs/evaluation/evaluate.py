@@ -437,6 +437,8 @@ def _evaluate(store, methods, where, out: Path, *, model, compute, frame_step,
                          files=files, difficulty=difficulty)
     text += f"\n## Best Step-2 method\n\n{best[1]}\n" + gt_section
     text += synthesis_section(store, model_name if model_name in models else None, with_truth, out)
+    if (out / "synthesis.png").exists():
+        figure_files["synthesis"] = "synthesis.png"
     report_path = out / "report.md"
     report_path.write_text(text)
     _phase_done(bar, "write", time.perf_counter() - phase,
