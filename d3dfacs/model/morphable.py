@@ -244,12 +244,9 @@ class MorphableModel:
         if self.au_basis is None:
             raise ParameterError(f"model {self.name!r} has no AU basis; attach one with "
                                  "with_au_basis(learn_au_displacements(...))")
-        if base not in ("neutral", "mean"):
-            raise ParameterError(f"base must be 'neutral' or 'mean', got {base!r}")
-        b = self.au_basis.parameters(facs, intensity)
-        if base == "mean":
-            b = b - self.au_basis.neutral
-        return self.reconstruct(b)
+        _check_base(base)
+        return self.reconstruct(_from_base(self.au_basis.parameters(facs, intensity),
+                                           self.au_basis.neutral, base))
 
     def synthesise_texture(self, facs, intensity: float | Mapping = 1.0, *,
                            base: str = "neutral") -> np.ndarray:
@@ -273,9 +270,18 @@ class MorphableModel:
             raise ParameterError(f"model {self.name!r} has no AU texture displacements "
                                  "(built before they were learnt, or without a texture "
                                  "model); rebuild it with build_model")
-        if base not in ("neutral", "mean"):
-            raise ParameterError(f"base must be 'neutral' or 'mean', got {base!r}")
-        b = self.au_basis.texture_parameters(facs, intensity)
-        if base == "mean":
-            b = b - self.au_basis.texture_neutral
-        return self.reconstruct_texture(b)
+        _check_base(base)
+        return self.reconstruct_texture(_from_base(
+            self.au_basis.texture_parameters(facs, intensity), self.au_basis.texture_neutral, base))
+
+
+def _check_base(base: str) -> None:
+    if base not in ("neutral", "mean"):
+        raise ParameterError(f"base must be 'neutral' or 'mean', got {base!r}")
+
+
+def _from_base(b: np.ndarray, neutral: np.ndarray, base: str) -> np.ndarray:
+    """AU-synthesised parameters ``b`` (neutral + displacements) from ``base``:
+    as they are for ``"neutral"``, without the neutral for ``"mean"`` (the
+    model mean is b = 0)."""
+    return b - neutral if base == "mean" else b
